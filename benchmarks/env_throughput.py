@@ -1,0 +1,92 @@
+"""Rendered agent-steps per second of the MJX pendulum (8 physics steps + one 28×28 ray-cast frame each).
+
+    python -m benchmarks.env_throughput [--batch 1 64 1024] [--steps 125] [--out benchmarks/results]
+
+Each measurement jit-compiles a ``lax.scan`` over ``--steps`` agent steps of a vmapped ``env.step`` (random actions),
+runs it once to warm up, then times ``--repeats`` runs. Writes ``env_throughput_<platform>.json`` and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from compact_jax.envs import PendulumSwingup
+from compact_jax.io import atomic_write_json, ensure_out_dir
+
+
+def measure(env: PendulumSwingup, batch: int, steps: int, repeats: int, seed: int) -> dict:
+    @jax.jit
+    def rollout(key):
+        keys = jax.random.split(key, batch + 1)
+        state = jax.vmap(env.reset)(keys[1:])
+
+        def body(carry, k):
+            s, total = carry
+            a = jax.random.uniform(k, (batch, 1), minval=-1, maxval=1)
+            s = jax.vmap(env.step)(s, a)
+            return (s, total + s.reward), None
+
+        (state, total), _ = jax.lax.scan(body, (state, jnp.zeros(batch)), jax.random.split(keys[0], steps))
+        return total
+
+    key = jax.random.PRNGKey(seed)
+    t0 = time.perf_counter()
+    jax.block_until_ready(rollout(key))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(rollout(jax.random.fold_in(key, r)))
+        times.append(time.perf_counter() - t0)
+    best = min(times)
+    return {
+        "batch": batch,
+        "agent_steps_per_run": batch * steps,
+        "compile_and_first_run_s": compile_s,
+        "run_s_median": float(np.median(times)),
+        "agent_steps_per_s": batch * steps / float(np.median(times)),
+        "agent_steps_per_s_best": batch * steps / best,
+    }
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--batch", type=int, nargs="+", default=[1, 64, 1024], help="batch sizes (parallel envs) to time")
+    p.add_argument("--steps", type=int, default=125, help="agent steps per timed rollout (125 = one episode)")
+    p.add_argument("--repeats", type=int, default=3, help="timed runs per batch size (after one warm-up run)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed for starts and random actions")
+    p.add_argument("--out", default="benchmarks/results", help="folder for env_throughput_<platform>.json")
+    args = p.parse_args(argv)
+
+    env = PendulumSwingup()
+    device = jax.devices()[0]
+    rows = [measure(env, b, args.steps, args.repeats, args.seed) for b in args.batch]
+    result = {
+        "benchmark": "env_throughput",
+        "platform": device.platform,
+        "device": device.device_kind,
+        "cpu_count": os.cpu_count(),
+        "machine": platform.machine(),
+        "jax_version": jax.__version__,
+        "integrator": "RK4",
+        "physics_steps_per_agent_step": env.config.action_repeat,
+        "image": list(env.observation_size),
+        "results": rows,
+    }
+    out = ensure_out_dir(args.out)
+    path = atomic_write_json(out / f"env_throughput_{device.platform}.json", result)
+    print(f"{'batch':>6} {'agent-steps/s':>14} {'compile+1st (s)':>16}   [{device.device_kind}]")
+    for r in rows:
+        print(f"{r['batch']:>6} {r['agent_steps_per_s']:>14,.0f} {r['compile_and_first_run_s']:>16.1f}")
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

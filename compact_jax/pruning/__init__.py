@@ -1,0 +1,49 @@
+"""Component-aware structured pruning of any function of a Flax params pytree (COM-PACT; DepGraph).
+
+    groups = find_groups(fn, params, *example_args)     # jaxpr dependency analysis → GroupSet
+    masks = make_masks(groups, params, c)                # jit/vmap-able in c (one coefficient per group)
+    s = sparsity(groups, params, c)                      # exact removed / total parameters
+    small, widths = compact(groups, params, c)           # physically smaller params + module widths
+
+Generic: nothing here knows TD-MPC. Trace the closed loop (a plan or a multi-step latent rollout) so that a
+dynamics model's output joins the latent group.
+"""
+
+from compact_jax.pruning.coefficients import check_coefficients, kept_units
+from compact_jax.pruning.compaction import compact, compacted_shapes, module_widths
+from compact_jax.pruning.flops import count_flops
+from compact_jax.pruning.groups import find_groups
+from compact_jax.pruning.importance import METHODS, rank, unit_scores
+from compact_jax.pruning.io import load_compacted, save_compacted
+from compact_jax.pruning.layers import KeptUnitsLayerNorm
+from compact_jax.pruning.masks import make_masks
+from compact_jax.pruning.paths import leaf_paths
+from compact_jax.pruning.sparsity import coefficients_for_sparsity, removed_params, sparsity
+from compact_jax.pruning.types import COMPONENT, COUPLING, Group, GroupMember, GroupSet, PruningPlan
+
+__all__ = [
+    "COMPONENT",
+    "COUPLING",
+    "METHODS",
+    "Group",
+    "GroupMember",
+    "GroupSet",
+    "KeptUnitsLayerNorm",
+    "PruningPlan",
+    "check_coefficients",
+    "coefficients_for_sparsity",
+    "compact",
+    "compacted_shapes",
+    "count_flops",
+    "find_groups",
+    "kept_units",
+    "leaf_paths",
+    "load_compacted",
+    "make_masks",
+    "module_widths",
+    "rank",
+    "removed_params",
+    "save_compacted",
+    "sparsity",
+    "unit_scores",
+]

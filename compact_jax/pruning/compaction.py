@@ -1,0 +1,56 @@
+"""Compaction: physically remove the pruned units (DepGraph, Fang et al., CVPR 2023, Sec. 3.1: prune a group
+by slicing every member).
+
+``compact(groups, params, c)`` keeps, along every member axis, the indices of kept units in their original order,
+so concatenation offsets and flattening stride maps stay consistent; its outputs equal the masked model's (see
+``masks.py``). It returns the smaller params and the new width of every module with a ``kernel`` (Flax ``Dense`` /
+``Conv`` ``features``: the last axis of the kernel), which a model needs to be rebuilt at the compacted size.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from compact_jax.pruning.coefficients import axis_keeps, concrete_coefficients
+from compact_jax.pruning.paths import check_params
+from compact_jax.pruning.types import GroupSet
+
+
+def _kept_indices(groups: GroupSet, c) -> dict[tuple[str, int], np.ndarray]:
+    keeps = axis_keeps(groups, concrete_coefficients(groups, c))
+    return {key: np.flatnonzero(np.asarray(keep)) for key, keep in keeps.items()}
+
+
+def compacted_shapes(groups: GroupSet, c) -> tuple[tuple[int, ...], ...]:
+    """The shape of every leaf (in ``groups.leaf_paths`` order) after compaction with ``c``."""
+    kept = _kept_indices(groups, c)
+    return tuple(
+        tuple(kept[(path, a)].size if (path, a) in kept else n for a, n in enumerate(shape))
+        for path, shape in zip(groups.leaf_paths, groups.leaf_shapes)
+    )
+
+
+def module_widths(paths, shapes) -> dict[str, int]:
+    """``{module path: size of the last axis of its kernel}`` for every module with a ``kernel`` leaf."""
+    return {
+        path.rpartition("/")[0]: int(shape[-1])
+        for path, shape in zip(paths, shapes)
+        if path.rpartition("/")[2] == "kernel" and len(shape)
+    }
+
+
+def compact(groups: GroupSet, params, c) -> tuple[object, dict[str, int]]:
+    """``(smaller params, module widths)``: ``params`` with the units removed by concrete coefficients ``c``."""
+    leaves = check_params(groups, params)
+    kept = _kept_indices(groups, c)
+    out = []
+    for path, leaf in zip(groups.leaf_paths, leaves):
+        x = jnp.asarray(leaf)
+        for axis in range(x.ndim):
+            if (path, axis) in kept:
+                x = jnp.take(x, kept[(path, axis)], axis=axis)
+        out.append(x)
+    small = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(params), out)
+    return small, module_widths(groups.leaf_paths, [x.shape for x in out])

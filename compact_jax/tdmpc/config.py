@@ -1,0 +1,248 @@
+"""Configuration of the TD-MPC agent: the TOLD model, the MPPI planner and training.
+
+Every value of ``TDMPCConfig.default()`` is TD-MPC's (Hansen, Wang & Su, 2022, Table/Appendix "hyperparameters",
+pixel settings) at the seed paper's 28×28 pendulum (COM-PACT, Table 1); the few that must change with the image
+size are documented where they are set. ``TDMPCConfig.cpu()`` only lightens the planner used while *collecting*
+training data; ``TDMPCConfig.tiny()`` is a toy-sized agent for tests.
+
+All configs are frozen, hashable dataclasses, so they can be static arguments of ``jax.jit``; ``to_dict`` /
+``from_dict`` round-trip them through JSON (checkpoint metadata).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+
+@dataclasses.dataclass(frozen=True)
+class Schedule:
+    """TD-MPC's ``linear(init, final, duration)`` schedule over agent steps (Hansen et al. 2022, App. B)."""
+
+    init: float
+    final: float
+    duration: int
+
+    def __post_init__(self):
+        if self.duration < 0:
+            raise ValueError(f"schedule duration must be >= 0, got {self.duration}")
+
+    def value(self, step: int) -> float:
+        """The scheduled value after ``step`` agent steps: linear from ``init`` to ``final``, then constant."""
+        if self.duration == 0:
+            return float(self.final)
+        mix = min(max(step / self.duration, 0.0), 1.0)
+        return float((1.0 - mix) * self.init + mix * self.final)
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """The TOLD model (Hansen et al. 2022, Sec. 3 and App. C) for pixel observations.
+
+    The encoder is four VALID convolutions (kernels 7, 5, 3, 3) with ``num_channels`` channels; TD-MPC uses
+    stride 2 everywhere at 84×84, which at 28×28 would shrink the image to nothing, so the seed paper's
+    1,548,360-parameter model uses strides (2, 1, 1, 1): 28 → 11 → 7 → 5 → 3, i.e. 3·3·32 = 288 features.
+    """
+
+    obs_shape: tuple[int, int, int] = (28, 28, 9)
+    action_dim: int = 1
+    num_channels: int = 32
+    kernel_sizes: tuple[int, ...] = (7, 5, 3, 3)
+    strides: tuple[int, ...] = (2, 1, 1, 1)
+    latent_dim: int = 50
+    mlp_dim: int = 512
+    layer_norm_eps: float = 1e-5  # PyTorch's nn.LayerNorm default, as in TD-MPC's Q-functions
+
+    def __post_init__(self):
+        if len(self.kernel_sizes) != len(self.strides):
+            raise ValueError(
+                f"kernel_sizes {self.kernel_sizes} and strides {self.strides} must have the same length"
+            )
+        size = self.obs_shape[0]
+        for k, s in zip(self.kernel_sizes, self.strides):
+            size = (size - k) // s + 1
+            if size < 1:
+                raise ValueError(
+                    f"encoder kernels {self.kernel_sizes} / strides {self.strides} shrink a "
+                    f"{self.obs_shape[0]}-pixel image below one pixel"
+                )
+
+    @property
+    def encoder_out_size(self) -> int:
+        """Spatial size of the last conv's output (3 for the default 28×28 encoder)."""
+        size = self.obs_shape[0]
+        for k, s in zip(self.kernel_sizes, self.strides):
+            size = (size - k) // s + 1
+        return size
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """MPPI planning in TOLD's latent space (Hansen et al. 2022, Alg. 1 and App. B).
+
+    ``num_pi_trajs`` = int(mixture_coef · num_samples) = int(0.05 · 512) = 25 trajectories come from the policy.
+    """
+
+    horizon: int = 5
+    iterations: int = 6
+    num_samples: int = 512
+    num_pi_trajs: int = 25
+    num_elites: int = 64
+    temperature: float = 0.5
+    momentum: float = 0.1
+    min_std: float = 0.05
+    max_std: float = 2.0
+    discount: float = 0.99
+
+    def __post_init__(self):
+        if self.horizon < 1 or self.iterations < 1:
+            raise ValueError(f"horizon and iterations must be >= 1, got {self.horizon}, {self.iterations}")
+        if not 1 <= self.num_elites <= self.num_samples + self.num_pi_trajs:
+            raise ValueError(
+                f"num_elites={self.num_elites} must be in [1, num_samples + num_pi_trajs = "
+                f"{self.num_samples + self.num_pi_trajs}]"
+            )
+        if not 0 < self.min_std <= self.max_std:
+            raise ValueError(f"need 0 < min_std <= max_std, got {self.min_std}, {self.max_std}")
+
+    @classmethod
+    def light(cls) -> "PlannerConfig":
+        """A ~5× cheaper planner for collecting data on CPU: 3 iterations of 256 + 12 samples, 32 elites.
+
+        Keeps TD-MPC's elite fraction (1/8) and mixture coefficient (0.05); evaluation always uses the full planner.
+        """
+        return cls(iterations=3, num_samples=256, num_pi_trajs=12, num_elites=32)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """TD-MPC learning (Hansen et al. 2022, Eqs. 3-5 and App. B, pixel settings).
+
+    Steps are agent steps (one per action, i.e. 8 physics steps); one episode is 125 of them.
+    ``buffer_capacity`` (steps): TD-MPC keeps min(train steps, 10⁶); a fixed 10⁶ (2.4 GB of frames) is the same for
+    any run we make and lets ``--steps`` be extended on resume.
+    ``aug_pad``: TD-MPC pads ``img_size // 21`` pixels (4 at 84 px) for its random shift; at 28 px that is 1.
+    ``updates_per_step``: gradient updates per collected agent step (TD-MPC: 1).
+    ``collect_planner``: planner used while collecting data (``None`` = the agent's planner); evaluation always
+    uses the agent's planner.
+    """
+
+    steps: int = 100_000
+    batch_size: int = 256
+    lr: float = 3e-4
+    consistency_coef: float = 2.0
+    reward_coef: float = 0.5
+    value_coef: float = 0.1
+    rho: float = 0.5
+    grad_clip_norm: float = 10.0
+    tau: float = 0.01
+    update_freq: int = 2
+    seed_steps: int = 5000
+    std_schedule: Schedule = Schedule(0.5, 0.05, 25_000)
+    horizon_schedule: Schedule = Schedule(1, 5, 25_000)
+    per_alpha: float = 0.6
+    per_beta: float = 0.4
+    buffer_capacity: int = 1_000_000
+    aug_pad: int = 1
+    num_envs: int = 1
+    updates_per_step: float = 1.0
+    eval_every: int = 5_000
+    eval_episodes: int = 10
+    checkpoint_every: int = 10_000
+    collect_planner: PlannerConfig | None = None
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "num_envs", "update_freq", "eval_episodes", "eval_every",
+                     "checkpoint_every", "buffer_capacity"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.seed_steps < 0 or self.aug_pad < 0:
+            raise ValueError(f"seed_steps and aug_pad must be >= 0, got {self.seed_steps}, {self.aug_pad}")
+        if self.updates_per_step <= 0:
+            raise ValueError(f"updates_per_step must be > 0, got {self.updates_per_step}")
+
+
+@dataclasses.dataclass(frozen=True)
+class TDMPCConfig:
+    """Model, planner and training settings of one TD-MPC agent."""
+
+    model: ModelConfig = ModelConfig()
+    planner: PlannerConfig = PlannerConfig()
+    train: TrainConfig = TrainConfig()
+
+    def __post_init__(self):
+        if self.train.horizon_schedule.final > self.planner.horizon:
+            raise ValueError(
+                f"horizon schedule ends at {self.train.horizon_schedule.final} > planner horizon "
+                f"{self.planner.horizon}"
+            )
+
+    @classmethod
+    def default(cls) -> "TDMPCConfig":
+        """TD-MPC's pixel settings on the 28×28 pendulum (1,548,360 parameters)."""
+        return cls()
+
+    @classmethod
+    def cpu(cls) -> "TDMPCConfig":
+        """``default()`` with the light planner (``PlannerConfig.light()``) for data collection on a small CPU."""
+        return cls(train=TrainConfig(collect_planner=PlannerConfig.light(), eval_every=10_000))
+
+    @classmethod
+    def tiny(cls) -> "TDMPCConfig":
+        """A toy agent for tests: narrow networks, horizon 3, 2 planner iterations of 16 + 4 samples, 4 episodes."""
+        return cls(
+            model=ModelConfig(num_channels=4, latent_dim=8, mlp_dim=16),
+            planner=PlannerConfig(horizon=3, iterations=2, num_samples=16, num_pi_trajs=4, num_elites=4),
+            train=TrainConfig(
+                steps=500,
+                batch_size=8,
+                seed_steps=125,
+                std_schedule=Schedule(0.5, 0.05, 250),
+                horizon_schedule=Schedule(1, 3, 250),
+                eval_every=250,
+                eval_episodes=2,
+                checkpoint_every=250,
+                buffer_capacity=2_000,
+            ),
+        )
+
+    @classmethod
+    def preset(cls, name: str) -> "TDMPCConfig":
+        """The named preset (``default``, ``cpu`` or ``tiny``)."""
+        presets = {"default": cls.default, "cpu": cls.cpu, "tiny": cls.tiny}
+        if name not in presets:
+            raise ValueError(f"unknown preset {name!r}; choose one of {sorted(presets)}")
+        return presets[name]()
+
+    def replace(self, **changes) -> "TDMPCConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready nested dict (tuples become lists)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TDMPCConfig":
+        """Inverse of ``to_dict``; unknown or missing keys raise ``ValueError``."""
+        try:
+            train = dict(d["train"])
+            for name in ("std_schedule", "horizon_schedule"):
+                train[name] = _build(Schedule, train[name])
+            if train.get("collect_planner") is not None:
+                train["collect_planner"] = _build(PlannerConfig, train["collect_planner"])
+            return cls(
+                model=_build(ModelConfig, d["model"]),
+                planner=_build(PlannerConfig, d["planner"]),
+                train=_build(TrainConfig, train),
+            )
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"not a TDMPCConfig dict: {e}") from e
+
+
+def _build(kind, d: dict[str, Any]):
+    """Construct dataclass ``kind`` from ``d``, turning JSON lists back into tuples."""
+    names = {f.name for f in dataclasses.fields(kind)}
+    unknown = set(d) - names
+    if unknown:
+        raise ValueError(f"unknown {kind.__name__} fields: {sorted(unknown)}")
+    return kind(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})

@@ -1,0 +1,199 @@
+"""TOLD, the Task-Oriented Latent Dynamics model of TD-MPC (Hansen, Wang & Su, 2022, Sec. 3.2 and App. C).
+
+Five learned components around a latent state ``z``:
+
+- representation ``z = h(s)``: ``encoder`` (pixels → latent);
+- latent dynamics ``z' = d(z, a)``: ``dynamics``;
+- reward ``r̂ = R(z, a)``: ``reward``;
+- policy ``â = π(z)``: ``pi`` (tanh-squashed);
+- two state-action values ``Q1(z, a)``, ``Q2(z, a)``: ``q1``, ``q2``.
+
+The parameter tree is Flax's ``{"params": {"encoder": ..., "dynamics": ..., "reward": ..., "pi": ..., "q1": ...,
+"q2": ...}}``; the pruning library keys components on those six names. Inside them layers keep Flax's automatic
+names (``Conv_0`` … ``Conv_3``, ``Dense_0`` … ``Dense_2``, ``LayerNorm_0``). At the default size the online model has
+exactly 1,548,360 parameters (COM-PACT, Table 1).
+
+Initialisation is TD-MPC's ``orthogonal_init``: orthogonal weights (gain √2 for the ReLU convolutions, 1 for linear
+layers), zero biases, and zero last layers for the reward and both Q-functions.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import partial
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from compact_jax.tdmpc.config import ModelConfig
+
+_LINEAR_INIT = nn.initializers.orthogonal(1.0)
+_CONV_INIT = nn.initializers.orthogonal(math.sqrt(2.0))  # nn.init.calculate_gain("relu")
+_ZERO = nn.initializers.zeros
+
+
+class Encoder(nn.Module):
+    """Pixels (..., H, W, 9) uint8 → latent (..., latent_dim): x/255, 4× (VALID conv, ReLU), flatten, linear."""
+
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        batch_shape = obs.shape[:-3]
+        x = obs.reshape((-1, *obs.shape[-3:])).astype(jnp.float32) / 255.0
+        for kernel, stride in zip(self.cfg.kernel_sizes, self.cfg.strides):
+            x = nn.Conv(
+                self.cfg.num_channels,
+                (kernel, kernel),
+                strides=(stride, stride),
+                padding="VALID",
+                kernel_init=_CONV_INIT,
+                bias_init=_ZERO,
+            )(x)
+            x = nn.relu(x)
+        x = x.reshape((x.shape[0], -1))
+        z = nn.Dense(self.cfg.latent_dim, kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x)
+        return z.reshape((*batch_shape, self.cfg.latent_dim))
+
+
+class MLP(nn.Module):
+    """TD-MPC's ``mlp``: Linear, ELU, Linear, ELU, Linear (used by dynamics, reward and pi)."""
+
+    hidden_dim: int
+    out_dim: int
+    zero_last: bool = False
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        x = nn.elu(nn.Dense(self.hidden_dim, kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x))
+        x = nn.elu(nn.Dense(self.hidden_dim, kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x))
+        last_init = _ZERO if self.zero_last else _LINEAR_INIT
+        return nn.Dense(self.out_dim, kernel_init=last_init, bias_init=_ZERO)(x)
+
+
+class QFunction(nn.Module):
+    """TD-MPC's Q-function: Linear, LayerNorm, tanh, Linear, ELU, Linear(1), last layer zero-initialised.
+
+    The norm's parameters are ``LayerNorm_0/{scale,bias}`` (PyTorch eps 1e-5).
+    """
+
+    hidden_dim: int
+    eps: float
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        x = nn.Dense(self.hidden_dim, kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x)
+        x = jnp.tanh(nn.LayerNorm(epsilon=self.eps, name="LayerNorm_0")(x))
+        x = nn.elu(nn.Dense(self.hidden_dim, kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x))
+        return nn.Dense(1, kernel_init=_ZERO, bias_init=_ZERO)(x)[..., 0]
+
+
+def truncated_normal_action(mu: jax.Array, std: jax.Array, key: jax.Array, clip: float = 0.3) -> jax.Array:
+    """TD-MPC's ``TruncatedNormal(mu, std).sample(clip=0.3)`` for actions in [-1, 1].
+
+    Noise ``std·ε`` is clipped to ±``clip``; the sum is clamped to [-1 + 1e-6, 1 - 1e-6] with a straight-through
+    gradient (the clamp is the identity for backprop, as in TD-MPC).
+    """
+    eps = jnp.clip(std * jax.random.normal(key, mu.shape, mu.dtype), -clip, clip)
+    x = mu + eps
+    clamped = jnp.clip(x, -1.0 + 1e-6, 1.0 - 1e-6)
+    return x + jax.lax.stop_gradient(clamped - x)
+
+
+class TOLD(nn.Module):
+    """The TOLD model; call its methods through ``model.apply(params, ..., method=TOLD.<name>)``."""
+
+    cfg: ModelConfig
+
+    def setup(self):
+        c = self.cfg
+        self._encoder = Encoder(c, name="encoder")
+        self._dynamics = MLP(c.mlp_dim, c.latent_dim, name="dynamics")
+        self._reward = MLP(c.mlp_dim, 1, zero_last=True, name="reward")
+        self._pi = MLP(c.mlp_dim, c.action_dim, name="pi")
+        self._q1 = QFunction(c.mlp_dim, c.layer_norm_eps, name="q1")
+        self._q2 = QFunction(c.mlp_dim, c.layer_norm_eps, name="q2")
+
+    def encode(self, obs: jax.Array) -> jax.Array:
+        """``z = h(s)``: uint8 pixels (..., 28, 28, 9) → latent (..., latent_dim)."""
+        return self._encoder(obs)
+
+    def next(self, z: jax.Array, a: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """One latent step ``(z', r̂) = (d(z, a), R(z, a))``; ``r̂`` has shape ``z.shape[:-1]``."""
+        za = jnp.concatenate([z, a], axis=-1)
+        return self._dynamics(za), self._reward(za)[..., 0]
+
+    def pi(self, z: jax.Array, std: float | jax.Array = 0.0, key: jax.Array | None = None) -> jax.Array:
+        """Policy action ``tanh(π(z))``; with a ``key``, plus TD-MPC's clipped Gaussian noise of scale ``std``."""
+        mu = jnp.tanh(self._pi(z))
+        if key is None:
+            return mu
+        return truncated_normal_action(mu, std, key)
+
+    def Q(self, z: jax.Array, a: jax.Array) -> tuple[jax.Array, jax.Array]:  # noqa: N802 (TD-MPC's name)
+        """Both state-action values ``(Q1(z, a), Q2(z, a))``, each of shape ``z.shape[:-1]``."""
+        za = jnp.concatenate([z, a], axis=-1)
+        return self._q1(za), self._q2(za)
+
+    def __call__(self, obs: jax.Array, a: jax.Array):
+        """Every component once (used to initialise all parameters): ``(z, z', r̂, π(z), Q1, Q2)``."""
+        z = self.encode(obs)
+        z_next, r = self.next(z, a)
+        q1, q2 = self.Q(z, a)
+        return z, z_next, r, self.pi(z), q1, q2
+
+
+def make_model(cfg: ModelConfig) -> TOLD:
+    return TOLD(cfg)
+
+
+@partial(jax.jit, static_argnums=0)
+def init_params(cfg: ModelConfig, key: jax.Array) -> dict:
+    """Fresh TOLD variables ``{"params": {...}}`` for ``cfg`` (TD-MPC's orthogonal initialisation; jitted, as
+    op-by-op initialisation compiles every layer shape separately)."""
+    obs = jnp.zeros((1, *cfg.obs_shape), jnp.uint8)
+    a = jnp.zeros((1, cfg.action_dim), jnp.float32)
+    return TOLD(cfg).init(key, obs, a)
+
+
+def abstract_params(cfg: ModelConfig) -> dict:
+    """The shapes and dtypes of ``init_params(cfg, key)`` without computing them."""
+    return jax.eval_shape(lambda k: init_params(cfg, k), jax.random.key(0))
+
+
+def count_params(params) -> int:
+    """Number of scalars in a params pytree (COM-PACT counts every weight, bias and norm parameter)."""
+    return int(sum(math.prod(x.shape) for x in jax.tree.leaves(params)))
+
+
+def component_param_counts(params) -> dict[str, int]:
+    """Parameter count per TOLD component (``encoder``, ``dynamics``, ``reward``, ``pi``, ``q1``, ``q2``)."""
+    return {name: count_params(sub) for name, sub in params["params"].items()}
+
+
+def forward_flops(cfg: ModelConfig) -> dict[str, int]:
+    """Analytic FLOPs (2 per multiply-add) of one forward pass of each component for one input.
+
+    Counts the matrix products and convolutions only (biases, activations and norms are O(width) and ignored).
+    """
+    c = cfg
+    size, cin, enc = c.obs_shape[0], c.obs_shape[2], 0
+    for k, s in zip(c.kernel_sizes, c.strides):
+        size = (size - k) // s + 1
+        enc += 2 * size * size * k * k * cin * c.num_channels
+        cin = c.num_channels
+    enc += 2 * size * size * cin * c.latent_dim
+    za = c.latent_dim + c.action_dim
+
+    def mlp(d_in, d_out):
+        return 2 * (d_in * c.mlp_dim + c.mlp_dim * c.mlp_dim + c.mlp_dim * d_out)
+
+    return {
+        "encoder": enc,
+        "dynamics": mlp(za, c.latent_dim),
+        "reward": mlp(za, 1),
+        "pi": mlp(c.latent_dim, c.action_dim),
+        "q1": mlp(za, 1),
+        "q2": mlp(za, 1),
+    }

@@ -1,0 +1,176 @@
+"""MPPI planning with TOLD (Hansen, Wang & Su, 2022, Sec. 3.1, Alg. 1 and App. B).
+
+``plan`` is one pure jitted function of ``(params, obs, state, key)``: it encodes one observation, rolls
+``num_samples`` Gaussian and ``num_pi_trajs`` policy action sequences through the latent dynamics, scores them by
+
+    V = Σ_{t<H} γ^t R(z_t, a_t) + γ^H min(Q1, Q2)(z_H, π(z_H))                      (Hansen et al. 2022, Eq. 6)
+
+and refits the sampling distribution to the ``num_elites`` best with weights exp(τ·(V − V_max)) for
+``iterations`` rounds (mean with momentum, std clamped to [min_std, max_std]). The executed action is the first
+action of one elite drawn by weight — inside the graph (``jax.random.categorical``), so nothing syncs with the host.
+The planning mean is warm-started from the previous step's, shifted by one (``PlannerState``).
+
+``plan`` has no batch dimension of its own; ``jax.vmap`` it over environments (obs, state, key) and/or over a
+leading axis of ``params`` (a population of controllers). The configuration is a static argument, so a vmapped
+``plan`` compiles once per configuration and input shape.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from compact_jax.tdmpc.config import TDMPCConfig
+from compact_jax.tdmpc.model import TOLD, forward_flops
+
+
+@struct.dataclass
+class PlannerState:
+    """What MPPI carries from one step to the next.
+
+    ``mean``: the previous step's final planning mean, shape ``(horizon, action_dim)``.
+    ``first``: True at the first step of an episode, where the mean starts at zero instead (TD-MPC's ``t0``).
+    """
+
+    mean: jax.Array
+    first: jax.Array
+
+
+def init_planner_state(cfg: TDMPCConfig, batch_shape: tuple[int, ...] = ()) -> PlannerState:
+    """The planner state at the start of an episode (for ``batch_shape`` independent environments)."""
+    return PlannerState(
+        mean=jnp.zeros((*batch_shape, cfg.planner.horizon, cfg.model.action_dim), jnp.float32),
+        first=jnp.ones(batch_shape, bool),
+    )
+
+
+@partial(jax.jit, static_argnames=("cfg", "horizon", "explore"))
+def plan(
+    params,
+    obs: jax.Array,
+    state: PlannerState,
+    key: jax.Array,
+    cfg: TDMPCConfig,
+    *,
+    horizon: int | None = None,
+    min_std: float | jax.Array | None = None,
+    explore: bool = False,
+) -> tuple[jax.Array, PlannerState]:
+    """One MPPI step: ``(action, next_state)`` for one observation ``obs`` (28, 28, 9) uint8.
+
+    Args:
+      params: TOLD variables ``{"params": ...}``.
+      obs: one stacked-frame observation (no batch axis; vmap for batches).
+      state: the ``PlannerState`` from the previous step (``init_planner_state`` at an episode start).
+      key: PRNG key.
+      cfg: the agent config (static); ``cfg.planner`` sets the planner.
+      horizon: planning horizon, at most ``cfg.planner.horizon`` (static; default the full horizon). TD-MPC's
+        horizon schedule plans shorter horizons early in training.
+      min_std: lower clamp of the sampling std (default ``cfg.planner.min_std``); TD-MPC clamps at its
+        exploration schedule (0.5 → 0.05) while training. May be traced.
+      explore: add Gaussian noise of the final std to the action (TD-MPC's training-mode exploration).
+
+    Returns:
+      ``action`` of shape ``(action_dim,)`` in [-1, 1] and the next ``PlannerState``.
+    """
+    pc, model = cfg.planner, TOLD(cfg.model)
+    h = pc.horizon if horizon is None else horizon
+    if not 1 <= h <= pc.horizon:
+        raise ValueError(f"horizon must be in [1, {pc.horizon}], got {h}")
+    lower = pc.min_std if min_std is None else min_std
+    n, n_pi, adim = pc.num_samples, pc.num_pi_trajs, cfg.model.action_dim
+    k_pi, k_iters, k_pick, k_noise = jax.random.split(key, 4)
+
+    def encode(o):
+        return model.apply(params, o, method=TOLD.encode)
+
+    def step(z, a):
+        return model.apply(params, z, a, method=TOLD.next)
+
+    def policy(z, k):
+        return model.apply(params, z, pc.min_std, k, method=TOLD.pi)
+
+    def estimate_value(z, actions, k):
+        """Eq. 6 for each of the ``actions.shape[1]`` sequences (all starting from latent ``z``)."""
+        zs = jnp.broadcast_to(z, (actions.shape[1], z.shape[-1]))
+
+        def body(carry, a):
+            zt, ret, disc = carry
+            zt, r = step(zt, a)
+            return (zt, ret + disc * r, disc * pc.discount), None
+
+        init = (zs, jnp.zeros(actions.shape[1]), jnp.ones(()))
+        (zh, ret, disc), _ = jax.lax.scan(body, init, actions)
+        q1, q2 = model.apply(params, zh, policy(zh, k), method=TOLD.Q)
+        return ret + disc * jnp.minimum(q1, q2)
+
+    z = encode(obs)
+
+    # Policy trajectories (TD-MPC samples them once per step, with the minimum std).
+    def pi_body(zt, k):
+        a = policy(zt, k)
+        return step(zt, a)[0], a
+
+    if n_pi > 0:
+        _, pi_actions = jax.lax.scan(pi_body, jnp.broadcast_to(z, (n_pi, z.shape[-1])), jax.random.split(k_pi, h))
+    else:
+        pi_actions = jnp.zeros((h, 0, adim))
+
+    shifted = jnp.concatenate([state.mean[1:h], jnp.zeros((1, adim))], axis=0)
+    mean0 = jnp.where(state.first, jnp.zeros_like(shifted), shifted)
+    std0 = jnp.full((h, adim), pc.max_std)
+
+    def iteration(carry, k):
+        mean, std, _, _ = carry
+        k_sample, k_value = jax.random.split(k)
+        noise = jax.random.normal(k_sample, (h, n, adim))
+        actions = jnp.clip(mean[:, None] + std[:, None] * noise, -1.0, 1.0)
+        actions = jnp.concatenate([actions, pi_actions], axis=1)
+        value = jnp.nan_to_num(estimate_value(z, actions, k_value), nan=0.0)
+        elite_value, elite_idx = jax.lax.top_k(value, pc.num_elites)
+        elite_actions = actions[:, elite_idx]  # (h, elites, adim)
+        score = jnp.exp(pc.temperature * (elite_value - elite_value.max()))
+        score = score / score.sum()
+        w = score[None, :, None]
+        new_mean = jnp.sum(w * elite_actions, axis=1) / (score.sum() + 1e-9)
+        new_std = jnp.sqrt(jnp.sum(w * (elite_actions - new_mean[:, None]) ** 2, axis=1) / (score.sum() + 1e-9))
+        new_std = jnp.clip(new_std, lower, pc.max_std)
+        mean = pc.momentum * mean + (1.0 - pc.momentum) * new_mean
+        return (mean, new_std, score, elite_actions), None
+
+    init = (mean0, std0, jnp.zeros(pc.num_elites), jnp.zeros((h, pc.num_elites, adim)))
+    (mean, std, score, elite_actions), _ = jax.lax.scan(iteration, init, jax.random.split(k_iters, pc.iterations))
+
+    pick = jax.random.categorical(k_pick, jnp.log(score))
+    action = elite_actions[0, pick]
+    if explore:
+        action = action + std[0] * jax.random.normal(k_noise, action.shape)
+    action = jnp.clip(action, -1.0, 1.0)
+
+    next_mean = jnp.zeros_like(state.mean).at[:h].set(mean)
+    return action, PlannerState(mean=next_mean, first=jnp.zeros_like(state.first))
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def policy_action(params, obs: jax.Array, cfg: TDMPCConfig) -> jax.Array:
+    """The policy's deterministic action ``tanh(π(h(obs)))`` without planning (any leading batch shape)."""
+    model = TOLD(cfg.model)
+    z = model.apply(params, obs, method=TOLD.encode)
+    return model.apply(params, z, method=TOLD.pi)
+
+
+def plan_flops(cfg: TDMPCConfig, horizon: int | None = None) -> int:
+    """Analytic FLOPs of one ``plan`` call (matrix products only; see ``model.forward_flops``).
+
+    One encoder pass; the policy rollout (``num_pi_trajs`` × horizon × (pi + dynamics)); then per iteration, for
+    every one of the ``num_samples + num_pi_trajs`` sequences, horizon × (dynamics + reward) plus the terminal
+    pi + Q1 + Q2.
+    """
+    f, pc = forward_flops(cfg.model), cfg.planner
+    h = pc.horizon if horizon is None else horizon
+    pi_rollout = pc.num_pi_trajs * h * (f["pi"] + f["dynamics"])
+    per_sequence = h * (f["dynamics"] + f["reward"]) + f["pi"] + f["q1"] + f["q2"]
+    return f["encoder"] + pi_rollout + pc.iterations * (pc.num_samples + pc.num_pi_trajs) * per_sequence

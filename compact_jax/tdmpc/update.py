@@ -1,0 +1,200 @@
+"""The TD-MPC update (Hansen, Wang & Su, 2022, Sec. 3.2, Eqs. 3-5, Alg. 2 and App. B).
+
+For a window (s_t, a_t, r_t, s_{t+1}) ... of ``H`` transitions, with z_0 = h(aug(s_0)) and z_{i+1} = d(z_i, a_i):
+
+    L = Σ_i ρ^i [ c₁ ‖z_{i+1} − sg(h⁻(aug(s_{i+1})))‖²/dim                              latent consistency (c₁ = 2)
+                 + c₂ (R(z_i, a_i) − r_i)²                                               reward (c₂ = 0.5)
+                 + c₃ Σ_k (Q_k(z_i, a_i) − sg(r_i + γ min_k Q⁻_k(z', π(z'))))² ]         value (c₃ = 0.1)
+
+with z' = h(aug(s_{i+1})) from the *online* encoder, h⁻ and Q⁻ the EMA target, ρ = 0.5, each term clamped at 1e4,
+weighted by the replay importance weights and averaged over the batch; the gradient is scaled by 1/H and its norm
+clipped at 10 (Adam). The policy then minimises −Σ_i ρ^i min(Q1, Q2)(sg(z_i), π(sg(z_i))) with its own Adam
+(Eq. 5). The target network follows the online one by EMA (τ = 0.01) every ``update_freq`` = 2 updates.
+New replay priorities are Σ_i ρ^i Σ_k |Q_k − target|.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from compact_jax.tdmpc.augment import random_shift
+from compact_jax.tdmpc.buffer import Batch, ReplayBuffer, sample, update_priorities
+from compact_jax.tdmpc.config import TDMPCConfig, TrainConfig
+from compact_jax.tdmpc.model import TOLD, init_params
+
+_LOSS_CLAMP = 1e4
+
+
+@struct.dataclass
+class TrainState:
+    """Everything the update changes: online and target TOLD variables, the two Adam states, the update count."""
+
+    params: Any
+    target_params: Any
+    model_opt_state: Any
+    pi_opt_state: Any
+    num_updates: jax.Array
+
+
+def optimizers(cfg: TrainConfig) -> tuple[optax.GradientTransformation, optax.GradientTransformation]:
+    """TD-MPC's two optimisers (model without pi; pi alone): gradient-norm clip, then Adam."""
+    def make():
+        return optax.chain(optax.clip_by_global_norm(cfg.grad_clip_norm), optax.adam(cfg.lr))
+
+    return make(), make()
+
+
+def split_pi(params) -> tuple[dict, dict]:
+    """``(model_part, pi_part)``: the variables without ``pi`` and ``pi``'s own variables."""
+    inner = params["params"]
+    return {"params": {k: v for k, v in inner.items() if k != "pi"}}, inner["pi"]
+
+
+def merge_pi(model_part, pi_part) -> dict:
+    """Inverse of ``split_pi``."""
+    return {"params": {**model_part["params"], "pi": pi_part}}
+
+
+def create_train_state(cfg: TDMPCConfig, key: jax.Array) -> TrainState:
+    """Fresh online parameters, a target copy and zeroed optimiser states."""
+    params = init_params(cfg.model, key)
+    model_tx, pi_tx = optimizers(cfg.train)
+    model_part, pi_part = split_pi(params)
+    return TrainState(
+        params=params,
+        target_params=jax.tree.map(jnp.copy, params),
+        model_opt_state=model_tx.init(model_part),
+        pi_opt_state=pi_tx.init(pi_part),
+        num_updates=jnp.zeros((), jnp.int32),
+    )
+
+
+def _model_loss(model_part, pi_part, target_params, batch: Batch, key: jax.Array, cfg: TDMPCConfig):
+    """Eq. 4 (weighted, clamped) and what the policy update and priorities need."""
+    tc, model = cfg.train, TOLD(cfg.model)
+    params = merge_pi(model_part, pi_part)
+    horizon, batch_size = batch.actions.shape[:2]
+    k_aug, k_pi = jax.random.split(key)
+    aug_keys = jax.random.split(k_aug, horizon + 1)
+    obs = jnp.stack([random_shift(k, o, tc.aug_pad) for k, o in zip(aug_keys, batch.obs)])
+
+    next_obs = obs[1:]
+    target_z = model.apply(target_params, next_obs, method=TOLD.encode)
+    online_next_z = model.apply(params, next_obs, method=TOLD.encode)
+    next_a = model.apply(params, online_next_z, cfg.planner.min_std, k_pi, method=TOLD.pi)
+    q1_t, q2_t = model.apply(target_params, online_next_z, next_a, method=TOLD.Q)
+    td_target = jax.lax.stop_gradient(batch.rewards + cfg.planner.discount * jnp.minimum(q1_t, q2_t))
+    target_z = jax.lax.stop_gradient(target_z)
+
+    z = model.apply(params, obs[0], method=TOLD.encode)
+    zs = [jax.lax.stop_gradient(z)]
+    consistency = reward = value = priority = jnp.zeros(batch_size)
+    for i in range(horizon):
+        rho = tc.rho**i
+        q1, q2 = model.apply(params, z, batch.actions[i], method=TOLD.Q)
+        z, r_pred = model.apply(params, z, batch.actions[i], method=TOLD.next)
+        zs.append(jax.lax.stop_gradient(z))
+        consistency += rho * jnp.mean((z - target_z[i]) ** 2, axis=-1)
+        reward += rho * (r_pred - batch.rewards[i]) ** 2
+        value += rho * ((q1 - td_target[i]) ** 2 + (q2 - td_target[i]) ** 2)
+        priority += rho * (jnp.abs(q1 - td_target[i]) + jnp.abs(q2 - td_target[i]))
+
+    total = (
+        tc.consistency_coef * jnp.minimum(consistency, _LOSS_CLAMP)
+        + tc.reward_coef * jnp.minimum(reward, _LOSS_CLAMP)
+        + tc.value_coef * jnp.minimum(value, _LOSS_CLAMP)
+    )
+    weighted = jnp.mean(total * batch.weights)
+    aux = {
+        "zs": jnp.stack(zs),
+        "priority": jax.lax.stop_gradient(jnp.minimum(priority, _LOSS_CLAMP)),
+        "consistency_loss": jnp.mean(consistency),
+        "reward_loss": jnp.mean(reward),
+        "value_loss": jnp.mean(value),
+        "total_loss": weighted,
+    }
+    # TD-MPC scales the gradient (not the logged loss) by 1/H.
+    return weighted / horizon, aux
+
+
+def _pi_loss(pi_part, model_part, zs: jax.Array, key: jax.Array, cfg: TDMPCConfig):
+    """Eq. 5: −Σ_i ρ^i mean(min(Q1, Q2)(z_i, π(z_i))) with Q fixed (only ``pi_part`` is differentiated)."""
+    model = TOLD(cfg.model)
+    params = merge_pi(jax.lax.stop_gradient(model_part), pi_part)
+    loss = 0.0
+    for i, k in enumerate(jax.random.split(key, zs.shape[0])):
+        a = model.apply(params, zs[i], cfg.planner.min_std, k, method=TOLD.pi)
+        q1, q2 = model.apply(params, zs[i], a, method=TOLD.Q)
+        loss += -jnp.mean(jnp.minimum(q1, q2)) * cfg.train.rho**i
+    return loss
+
+
+def update(state: TrainState, batch: Batch, key: jax.Array, cfg: TDMPCConfig) -> tuple[TrainState, dict, jax.Array]:
+    """One TD-MPC update (model, then policy, then the periodic EMA). Returns the new state, scalar metrics and
+    the new replay priorities of the batch's windows."""
+    tc = cfg.train
+    model_tx, pi_tx = optimizers(tc)
+    k_model, k_pi = jax.random.split(key)
+    model_part, pi_part = split_pi(state.params)
+
+    grads, aux = jax.grad(_model_loss, has_aux=True)(model_part, pi_part, state.target_params, batch, k_model, cfg)
+    updates, model_opt_state = model_tx.update(grads, state.model_opt_state, model_part)
+    model_part = optax.apply_updates(model_part, updates)
+
+    pi_loss, pi_grads = jax.value_and_grad(_pi_loss)(pi_part, model_part, aux["zs"], k_pi, cfg)
+    pi_updates, pi_opt_state = pi_tx.update(pi_grads, state.pi_opt_state, pi_part)
+    pi_part = optax.apply_updates(pi_part, pi_updates)
+
+    params = merge_pi(model_part, pi_part)
+    do_ema = state.num_updates % tc.update_freq == 0
+    target_params = jax.tree.map(
+        lambda t, p: jnp.where(do_ema, t + tc.tau * (p - t), t), state.target_params, params
+    )
+    metrics = {
+        "consistency_loss": aux["consistency_loss"],
+        "reward_loss": aux["reward_loss"],
+        "value_loss": aux["value_loss"],
+        "pi_loss": pi_loss,
+        "total_loss": aux["total_loss"],
+        "grad_norm": optax.global_norm(grads),
+    }
+    new_state = TrainState(
+        params=params,
+        target_params=target_params,
+        model_opt_state=model_opt_state,
+        pi_opt_state=pi_opt_state,
+        num_updates=state.num_updates + 1,
+    )
+    return new_state, metrics, aux["priority"]
+
+
+@partial(jax.jit, static_argnames=("cfg", "num_updates"), donate_argnums=(0, 1))
+def update_many(
+    state: TrainState, buffer: ReplayBuffer, key: jax.Array, cfg: TDMPCConfig, num_updates: int
+) -> tuple[TrainState, ReplayBuffer, dict]:
+    """``num_updates`` prioritised-replay updates in one ``lax.scan`` (sample, update, write priorities back).
+
+    ``state`` and ``buffer`` are donated. Returns the new state and buffer and the metrics averaged over the
+    updates.
+    """
+    tc = cfg.train
+
+    def body(carry, k):
+        state, priorities = carry
+        k_sample, k_update = jax.random.split(k)
+        buf = buffer.replace(priorities=priorities)
+        batch = sample(buf, k_sample, tc.batch_size, tc.per_alpha, tc.per_beta)
+        state, metrics, new_priority = update(state, batch, k_update, cfg)
+        priorities = update_priorities(buf, batch.episode, batch.step, new_priority).priorities
+        return (state, priorities), metrics
+
+    (state, priorities), metrics = jax.lax.scan(
+        body, (state, buffer.priorities), jax.random.split(key, num_updates)
+    )
+    return state, buffer.replace(priorities=priorities), jax.tree.map(jnp.mean, metrics)

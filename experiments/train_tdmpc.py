@@ -1,0 +1,99 @@
+"""Train TD-MPC from pixels on the MJX pendulum swing-up.
+
+    python -m experiments.train_tdmpc --preset default --seed 0 --out runs/tdmpc_s0
+    python -m experiments.train_tdmpc --out runs/tdmpc_s0 --seed 0 --resume --time-budget 540   # next chunk
+
+Writes ``training_log.csv``, ``reward_curve.png``, ``results.json``, the agents ``agent/`` (latest evaluation) and
+``agent_best/``, and the resumable ``checkpoints/`` into ``--out`` (see ``compact_jax.tdmpc.train``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+
+from compact_jax.tdmpc.checkpoint import latest_training_checkpoint, read_training_metadata
+from compact_jax.tdmpc.config import PlannerConfig, TDMPCConfig
+from compact_jax.tdmpc.train import resume_config, train
+
+# CLI flag -> TrainConfig field
+_OVERRIDES = {
+    "steps": "steps",
+    "batch_size": "batch_size",
+    "lr": "lr",
+    "seed_steps": "seed_steps",
+    "num_envs": "num_envs",
+    "updates_per_step": "updates_per_step",
+    "buffer_capacity": "buffer_capacity",
+    "eval_every": "eval_every",
+    "eval_episodes": "eval_episodes",
+    "checkpoint_every": "checkpoint_every",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m experiments.train_tdmpc", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", choices=("default", "cpu", "tiny"), default=None,
+                    help="config preset: default (TD-MPC), cpu (light collection planner), tiny (tests); "
+                         "default: 'default', or the checkpoint's with --resume")
+    ap.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    ap.add_argument("--out", required=True, help="output directory")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue from the latest checkpoint in --out (same --seed; learning settings must match)")
+    ap.add_argument("--steps", type=int, help="total agent steps to train (125 per episode)")
+    ap.add_argument("--time-budget", type=float, default=None,
+                    help="seconds: stop (checkpointed) before a round that would end later; continue with --resume")
+    ap.add_argument("--num-envs", type=int, help="environments collected in parallel per round")
+    ap.add_argument("--updates-per-step", type=float, help="gradient updates per collected agent step (TD-MPC: 1)")
+    ap.add_argument("--batch-size", type=int, help="replay batch size (TD-MPC pixels: 256)")
+    ap.add_argument("--lr", type=float, help="Adam learning rate (TD-MPC pixels: 3e-4)")
+    ap.add_argument("--seed-steps", type=int, help="agent steps of random actions before learning (TD-MPC: 5000)")
+    ap.add_argument("--buffer-capacity", type=int, help="replay capacity in agent steps")
+    ap.add_argument("--collect-planner", choices=("full", "light"), default=None,
+                    help="planner for data collection: full (the agent's) or light (PlannerConfig.light(), for CPU)")
+    ap.add_argument("--eval-every", type=int, help="evaluate every this many agent steps")
+    ap.add_argument("--eval-episodes", type=int, help="episodes per evaluation (default 10)")
+    ap.add_argument("--checkpoint-every", type=int, help="write a training checkpoint every this many agent steps")
+    ap.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return ap
+
+
+def config_from_args(args: argparse.Namespace, base: TDMPCConfig) -> TDMPCConfig:
+    """``base`` with the flags that were given."""
+    changes = {field: getattr(args, flag) for flag, field in _OVERRIDES.items() if getattr(args, flag) is not None}
+    if args.collect_planner is not None:
+        changes["collect_planner"] = PlannerConfig.light() if args.collect_planner == "light" else None
+    return base.replace(train=dataclasses.replace(base.train, **changes))
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = build_parser().parse_args(argv)
+    if args.resume:
+        latest = latest_training_checkpoint(f"{args.out}/checkpoints")
+        if latest is None:
+            raise SystemExit(f"--resume: no training checkpoint in {args.out}/checkpoints")
+        base = read_training_metadata(latest)[0]
+        if args.preset is not None:  # the preset must be the checkpoint's (up to run-control fields)
+            resume_config(config_from_args(args, TDMPCConfig.preset(args.preset)), base)
+    else:
+        base = TDMPCConfig.preset(args.preset or "default")
+    cfg = config_from_args(args, base)
+    results = train(cfg, args.out, seed=args.seed, resume=args.resume, time_budget=args.time_budget,
+                    show_progress=not args.no_progress)
+
+    def fmt(v):
+        return "-" if v is None else f"{v:.1f}"
+
+    print(f"\n{'agent steps':>12} {'episodes':>9} {'updates':>9} {'final eval':>16} {'best eval':>16} {'wall s':>8}")
+    print(f"{results['env_steps']:>12} {results['episodes']:>9} {results['num_updates']:>9} "
+          f"{fmt(results['final_eval_mean']) + ' ± ' + fmt(results['final_eval_std']):>16} "
+          f"{fmt(results['best_eval_mean']) + ' @ ' + str(results['best_eval_step']):>16} {results['wall_time_s']:>8.0f}")
+    if not results["complete"]:
+        print(f"stopped at the time budget; continue with --resume --out {args.out} --seed {args.seed}")
+    return results
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,226 @@
+"""Toy Flax models for the pruning tests, each rebuildable at any width.
+
+Every model takes ``w``: ``{module path: features}``, the same mapping ``compact`` returns, so a compacted model
+is ``type(model)(w=widths)``. ``CASES`` lists ``(name, model, example input shapes, fn)`` where
+``fn(model)(params, *inputs)`` is the traced function.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from compact_jax.pruning import KeptUnitsLayerNorm
+from compact_jax.search.closed_loop import told_closed_loop_fn
+
+
+class Residual(nn.Module):
+    """h1 = relu(inp(x)); h2 = h1 + mid(h1); out(relu(h2)): the add ties inp's and mid's outputs."""
+
+    w: Mapping[str, int]
+
+    @nn.compact
+    def __call__(self, x):
+        h = nn.relu(nn.Dense(self.w["inp"], name="inp")(x))
+        h = h + nn.Dense(self.w["mid"], name="mid")(h)
+        return nn.Dense(self.w["out"], name="out")(nn.relu(h))
+
+
+class Concat(nn.Module):
+    """out(concat(relu(a(x)), tanh(b(x)))): two groups, b's rows of ``out`` at an offset."""
+
+    w: Mapping[str, int]
+
+    @nn.compact
+    def __call__(self, x):
+        a = nn.relu(nn.Dense(self.w["a"], name="a")(x))
+        b = jnp.tanh(nn.Dense(self.w["b"], name="b")(x))
+        return nn.Dense(self.w["out"], name="out")(jnp.concatenate([a, b], axis=-1))
+
+
+class ConvFlatten(nn.Module):
+    """conv0 → conv1 → flatten (2×2×C) → fc → out: conv1's channels reach fc through the stride map."""
+
+    w: Mapping[str, int]
+
+    @nn.compact
+    def __call__(self, x):
+        x = nn.relu(nn.Conv(self.w["conv0"], (3, 3), strides=(2, 2), padding="VALID", name="conv0")(x))
+        x = nn.relu(nn.Conv(self.w["conv1"], (3, 3), padding="VALID", name="conv1")(x))
+        x = x.reshape((x.shape[0], -1))
+        x = nn.elu(nn.Dense(self.w["fc"], name="fc")(x))
+        return nn.Dense(self.w["out"], name="out")(x)
+
+
+class Norm(nn.Module):
+    """inp → LayerNorm → tanh → mid → ELU → out; the norm joins inp's group."""
+
+    w: Mapping[str, int]
+    kept_units: bool = True
+
+    @nn.compact
+    def __call__(self, x):
+        h = nn.Dense(self.w["inp"], name="inp")(x)
+        norm = KeptUnitsLayerNorm(name="norm") if self.kept_units else nn.LayerNorm(epsilon=1e-5, name="norm")
+        h = jnp.tanh(norm(h))
+        h = nn.elu(nn.Dense(self.w["mid"], name="mid")(h))
+        return nn.Dense(self.w["out"], name="out")(h)
+
+
+class MinHeads(nn.Module):
+    """min of two hidden branches (a, b: one group), then two scalar heads joined by min (two groups)."""
+
+    w: Mapping[str, int]
+
+    @nn.compact
+    def __call__(self, x):
+        h = nn.relu(jnp.minimum(nn.Dense(self.w["a"], name="a")(x), nn.Dense(self.w["b"], name="b")(x)))
+        q1 = nn.Dense(self.w["q1_out"], name="q1_out")(nn.elu(nn.Dense(self.w["q1"], name="q1")(h)))
+        q2 = nn.Dense(self.w["q2_out"], name="q2_out")(nn.elu(nn.Dense(self.w["q2"], name="q2")(h)))
+        return jnp.minimum(q1, q2)
+
+
+class MLP(nn.Module):
+    hidden: int
+    out: int
+
+    @nn.compact
+    def __call__(self, x):
+        return nn.Dense(self.out, name="Dense_1")(nn.relu(nn.Dense(self.hidden, name="Dense_0")(x)))
+
+
+class SharedInput(nn.Module):
+    """An encoder latent read by mlp1 and mlp2 (a coupling group); the raw input also read by mlp3 (fixed)."""
+
+    w: Mapping[str, int]
+
+    @nn.compact
+    def __call__(self, x):
+        z = nn.Dense(self.w["encoder"], name="encoder")(x)
+        y1 = MLP(self.w["mlp1/Dense_0"], self.w["mlp1/Dense_1"], name="mlp1")(z)
+        y2 = MLP(self.w["mlp2/Dense_0"], self.w["mlp2/Dense_1"], name="mlp2")(z)
+        y3 = MLP(self.w["mlp3/Dense_0"], self.w["mlp3/Dense_1"], name="mlp3")(x)
+        return y1 + y2 + y3
+
+
+class _Head(nn.Module):
+    """Dense, ELU, Dense, ELU, Dense (TD-MPC's mlp) or, with ``norm``, Dense, LayerNorm, tanh, Dense, ELU, Dense."""
+
+    w: Mapping[str, int]
+    prefix: str
+    norm: bool = False
+
+    @nn.compact
+    def __call__(self, x):
+        w = lambda k: self.w[f"{self.prefix}/Dense_{k}"]  # noqa: E731
+        x = nn.Dense(w(0), name="Dense_0")(x)
+        x = jnp.tanh(KeptUnitsLayerNorm(name="LayerNorm_0")(x)) if self.norm else nn.elu(x)
+        x = nn.elu(nn.Dense(w(1), name="Dense_1")(x))
+        return nn.Dense(w(2), name="Dense_2")(x)
+
+
+class _Encoder(nn.Module):
+    """x/255, two VALID convs with ReLU, flatten, Dense: TD-MPC's encoder, smaller."""
+
+    w: Mapping[str, int]
+
+    @nn.compact
+    def __call__(self, obs):
+        x = obs.astype(jnp.float32) / 255.0
+        for i, (k, s) in enumerate([(3, 2), (3, 1)]):
+            x = nn.relu(nn.Conv(self.w[f"encoder/Conv_{i}"], (k, k), strides=(s, s), padding="VALID")(x))
+        return nn.Dense(self.w["encoder/Dense_0"])(x.reshape((x.shape[0], -1)))
+
+
+class ToyTOLD(nn.Module):
+    """A small TOLD (Hansen et al. 2022) with per-module widths and kept-units LayerNorms in the Q-functions."""
+
+    w: Mapping[str, int]
+
+    def setup(self):
+        self.encoder = _Encoder(self.w)
+        self.dynamics = _Head(self.w, "dynamics")
+        self.reward = _Head(self.w, "reward")
+        self.policy = _Head(self.w, "pi", name="pi")
+        self.q1 = _Head(self.w, "q1", norm=True)
+        self.q2 = _Head(self.w, "q2", norm=True)
+
+    def encode(self, obs):
+        return self.encoder(obs)
+
+    def next(self, z, a):
+        za = jnp.concatenate([z, a], axis=-1)
+        return self.dynamics(za), self.reward(za)[..., 0]
+
+    def pi(self, z):
+        return jnp.tanh(self.policy(z))
+
+    def Q(self, z, a):  # noqa: N802
+        za = jnp.concatenate([z, a], axis=-1)
+        return self.q1(za)[..., 0], self.q2(za)[..., 0]
+
+    def __call__(self, obs, a):
+        z = self.encode(obs)
+        return self.next(z, a), self.Q(z, a), self.pi(z)
+
+
+def _toy_told_widths(latent=6, hidden=8, channels=4, action=1) -> dict[str, int]:
+    w = {"encoder/Conv_0": channels, "encoder/Conv_1": channels, "encoder/Dense_0": latent}
+    for head, out in (("dynamics", latent), ("reward", 1), ("pi", action), ("q1", 1), ("q2", 1)):
+        w.update({f"{head}/Dense_0": hidden, f"{head}/Dense_1": hidden, f"{head}/Dense_2": out})
+    return w
+
+
+def _apply(model):
+    return lambda params, x: model.apply(params, x)
+
+
+CASES = {
+    "residual": (Residual, {"inp": 6, "mid": 6, "out": 3}, [(2, 5)], _apply),
+    "concat": (Concat, {"a": 5, "b": 4, "out": 3}, [(2, 5)], _apply),
+    "conv_flatten": (ConvFlatten, {"conv0": 4, "conv1": 5, "fc": 6, "out": 2}, [(2, 9, 9, 3)], _apply),
+    "norm": (Norm, {"inp": 7, "mid": 6, "out": 2}, [(2, 4)], _apply),
+    "min_heads": (MinHeads, {"a": 6, "b": 6, "q1": 5, "q2": 4, "q1_out": 1, "q2_out": 1}, [(2, 4)], _apply),
+    "shared_input": (
+        SharedInput,
+        {"encoder": 5, **{f"mlp{i}/Dense_0": 6 for i in (1, 2, 3)}, **{f"mlp{i}/Dense_1": 1 for i in (1, 2, 3)}},
+        [(2, 4)],
+        _apply,
+    ),
+    "toy_told": (ToyTOLD, _toy_told_widths(), [(1, 9, 9, 3), (2, 1, 1)], told_closed_loop_fn),
+}
+
+
+def build(case: str, widths: Mapping[str, int] | None = None):
+    """``(model, fn, example inputs)`` of ``case`` at ``widths`` (default: the case's own)."""
+    cls, default, shapes, make_fn = CASES[case]
+    w = dict(default if widths is None else widths)
+    model = cls(w=w)
+    inputs = [jnp.zeros(s, jnp.uint8 if case == "toy_told" and i == 0 else jnp.float32) for i, s in enumerate(shapes)]
+    return model, make_fn(model), inputs
+
+
+def init(case: str, key: jax.Array):
+    """Params of ``case`` at its default widths, with random (non-zero) biases and norm parameters."""
+    model, _, inputs = build(case)
+    init_args = inputs if case != "toy_told" else [inputs[0], inputs[1][0]]
+    params = model.init(key, *init_args)
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    keys = jax.random.split(jax.random.fold_in(key, 1), len(leaves))
+    leaves = [x + 0.3 * jax.random.normal(k, x.shape, x.dtype) for x, k in zip(leaves, keys)]
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def random_inputs(case: str, key: jax.Array):
+    _, _, inputs = build(case)
+    keys = jax.random.split(key, len(inputs))
+    out = []
+    for k, x in zip(keys, inputs):
+        if x.dtype == jnp.uint8:
+            out.append(jax.random.randint(k, x.shape, 0, 256).astype(jnp.uint8))
+        else:
+            out.append(jax.random.normal(k, x.shape))
+    return out

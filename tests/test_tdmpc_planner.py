@@ -1,0 +1,83 @@
+"""MPPI planner: ranges, warm start, preference for the better action, vmap over controllers, one compile."""
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from compact_jax.tdmpc.config import TDMPCConfig
+from compact_jax.tdmpc.model import init_params
+from compact_jax.tdmpc.planner import init_planner_state, plan, policy_action
+
+CFG = TDMPCConfig.tiny()
+
+
+def _obs(key, batch=()):
+    return jax.random.randint(key, (*batch, *CFG.model.obs_shape), 0, 256).astype(jnp.uint8)
+
+
+def _reward_is(sign: float):
+    """Params whose reward is a monotone function of ``sign * a`` (dynamics and Q as initialised: Q = 0)."""
+    params = init_params(CFG.model, jax.random.key(0))
+    r = jax.tree.map(jnp.zeros_like, params["params"]["reward"])
+    latent = CFG.model.latent_dim
+    r["Dense_0"]["kernel"] = r["Dense_0"]["kernel"].at[latent, 0].set(sign)  # unit 0 = sign * a
+    r["Dense_1"]["kernel"] = r["Dense_1"]["kernel"].at[0, 0].set(1.0)
+    r["Dense_2"]["kernel"] = r["Dense_2"]["kernel"].at[0, 0].set(1.0)  # R = elu(elu(sign * a))
+    return {"params": {**params["params"], "reward": r}}
+
+
+def test_plan_returns_actions_in_range_and_warm_starts():
+    params = init_params(CFG.model, jax.random.key(1))
+    state = init_planner_state(CFG)
+    assert state.mean.shape == (CFG.planner.horizon, CFG.model.action_dim) and bool(state.first)
+    for i in range(3):
+        action, state = plan(params, _obs(jax.random.key(i)), state, jax.random.key(10 + i), CFG, explore=True)
+        assert action.shape == (CFG.model.action_dim,)
+        assert jnp.all(jnp.abs(action) <= 1.0)
+        assert not bool(state.first)
+    # A shorter (scheduled) horizon keeps the state's shape and leaves the unused tail at zero.
+    _, short = plan(params, _obs(jax.random.key(5)), state, jax.random.key(6), CFG, horizon=1, min_std=0.5)
+    assert short.mean.shape == state.mean.shape
+    np.testing.assert_array_equal(np.asarray(short.mean[1:]), 0.0)
+
+
+def test_planner_prefers_the_better_action():
+    cfg = CFG.replace(planner=CFG.planner.__class__(horizon=3, iterations=4, num_samples=64, num_pi_trajs=4,
+                                                    num_elites=8))
+    obs, state = _obs(jax.random.key(2)), init_planner_state(cfg)
+    for sign in (1.0, -1.0):
+        actions = [float(plan(_reward_is(sign), obs, state, jax.random.key(k), cfg)[0][0]) for k in range(5)]
+        assert sign * np.mean(actions) > 0.7, (sign, actions)
+
+
+def test_vmap_over_a_population_of_controllers_equals_a_loop_and_compiles_once():
+    pop = 3
+    population = jax.vmap(lambda k: init_params(CFG.model, k))(jax.random.split(jax.random.key(3), pop))
+    obs = _obs(jax.random.key(4), (pop,))
+    states = init_planner_state(CFG, (pop,))
+    keys = jax.random.split(jax.random.key(5), pop)
+    batched = jax.jit(jax.vmap(partial(plan, cfg=CFG)))
+    actions, new_states = batched(population, obs, states, keys)
+    for i in range(pop):
+        params_i = jax.tree.map(lambda x: x[i], population)
+        state_i = jax.tree.map(lambda x: x[i], states)
+        a_i, s_i = plan(params_i, obs[i], state_i, keys[i], CFG)
+        np.testing.assert_allclose(np.asarray(actions[i]), np.asarray(a_i), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(new_states.mean[i]), np.asarray(s_i.mean), rtol=1e-5, atol=1e-5)
+    # Other controllers and observations of the same shapes reuse the compiled function.
+    other = jax.tree.map(lambda x: x * 0.5, population)
+    batched(other, _obs(jax.random.key(6), (pop,)), new_states, keys)
+    assert batched._cache_size() == 1
+
+
+def test_vmap_over_environments_with_shared_params_and_policy_action():
+    params = init_params(CFG.model, jax.random.key(7))
+    obs = _obs(jax.random.key(8), (4,))
+    keys = jax.random.split(jax.random.key(9), 4)
+    actions, states = jax.vmap(partial(plan, cfg=CFG), in_axes=(None, 0, 0, 0))(
+        params, obs, init_planner_state(CFG, (4,)), keys)
+    assert actions.shape == (4, CFG.model.action_dim) and states.mean.shape[0] == 4
+    pi = policy_action(params, obs, CFG)
+    assert pi.shape == (4, CFG.model.action_dim) and jnp.all(jnp.abs(pi) <= 1.0)

@@ -1,0 +1,101 @@
+"""TD-MPC training on the real MJX pendulum (tiny preset): losses fall, resume is exact, outputs are complete."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from compact_jax.envs import PendulumSwingup
+from compact_jax.tdmpc.buffer import add_episodes, create_buffer, episode_frames, sample
+from compact_jax.tdmpc.checkpoint import load_agent
+from compact_jax.tdmpc.config import TDMPCConfig
+from compact_jax.tdmpc.train import LOG_FIELDS, train
+from compact_jax.tdmpc.update import _model_loss, create_train_state, split_pi, update_many
+
+CFG = TDMPCConfig.tiny()
+
+
+@pytest.fixture(scope="module")
+def env():
+    return PendulumSwingup()
+
+
+def test_updates_lower_the_losses(env):
+    """Real episodes started near upright (so rewards are non-zero), then 250 tiny-preset updates."""
+
+    @jax.jit
+    def episodes(key):
+        k0, k1 = jax.random.split(key)
+        angles = jax.random.uniform(k0, (4,), minval=-0.3, maxval=0.3)
+        states = jax.vmap(env.reset_to)(angles, jnp.zeros(4))
+
+        def body(s, k):
+            a = jax.random.uniform(k, (4, 1), minval=-1, maxval=1)
+            s = jax.vmap(env.step)(s, a)
+            return s, (s.obs[..., -3:], a, s.reward)
+
+        _, (frames, actions, rewards) = jax.lax.scan(body, states, jax.random.split(k1, env.episode_length))
+        stacked = jax.vmap(lambda o, f: episode_frames(o, f, 3), in_axes=(0, 1))(states.obs, frames)
+        return stacked, jnp.swapaxes(actions, 0, 1), jnp.swapaxes(rewards, 0, 1)
+
+    buf = create_buffer(4 * env.episode_length, env.episode_length, env.observation_size, 1, CFG.planner.horizon)
+    buf = add_episodes(buf, *episodes(jax.random.key(0)))
+    assert float(buf.rewards.sum()) > 0
+    probe = sample(buf, jax.random.key(1), 64, CFG.train.per_alpha, CFG.train.per_beta)
+
+    @jax.jit
+    def losses(state):
+        model_part, pi_part = split_pi(state.params)
+        return _model_loss(model_part, pi_part, state.target_params, probe, jax.random.key(2), CFG)[1]
+
+    state = create_train_state(CFG, jax.random.key(3))
+    before = losses(state)
+    for i in range(2):
+        state, buf, metrics = update_many(state, buf, jax.random.key(10 + i), cfg=CFG, num_updates=125)
+    after = losses(state)
+    assert int(state.num_updates) == 250
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+    for name in ("total_loss", "reward_loss", "value_loss"):
+        assert float(after[name]) < 0.7 * float(before[name]), (name, float(before[name]), float(after[name]))
+
+
+@pytest.mark.slow
+def test_training_resumes_exactly_and_writes_its_outputs(env, tmp_path):
+    cfg = CFG
+    straight = train(cfg, tmp_path / "straight", seed=3, env=env, show_progress=False)
+    assert straight["complete"] and straight["env_steps"] == cfg.train.steps
+
+    # The same run cut by a time budget after its first round, then resumed.
+    cut = train(cfg, tmp_path / "cut", seed=3, env=env, show_progress=False, time_budget=1e-3)
+    assert not cut["complete"] and cut["env_steps"] == env.episode_length
+    resumed = train(cfg, tmp_path / "cut", seed=3, env=env, show_progress=False, resume=True)
+    assert resumed["complete"]
+
+    _, a = load_agent(tmp_path / "straight" / "agent")
+    _, b = load_agent(tmp_path / "cut" / "agent")
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+    out = tmp_path / "straight"
+    rows = (out / "training_log.csv").read_text().splitlines()
+    assert rows[0].split(",") == list(LOG_FIELDS) and len(rows) == 1 + cfg.train.steps // env.episode_length
+    assert (out / "reward_curve.png").stat().st_size > 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["total_params"] > 0 and results["final_eval_mean"] is not None
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == [f"step_{cfg.train.steps:08d}"]
+    straight_log = (out / "training_log.csv").read_text().splitlines()
+    cut_log = (tmp_path / "cut" / "training_log.csv").read_text().splitlines()
+    without_wall_time = [[line.rsplit(",", 1)[0] for line in log] for log in (straight_log, cut_log)]
+    assert without_wall_time[0] == without_wall_time[1]
+
+    # Resuming with other learning settings or another seed is refused.
+    other = cfg.replace(train=dataclasses.replace(cfg.train, lr=1e-3, steps=625))
+    with pytest.raises(ValueError, match="lr: checkpoint 0.0003, now 0.001"):
+        train(other, out, seed=3, env=env, show_progress=False, resume=True)
+    with pytest.raises(ValueError, match="--seed 3, not 4"):
+        train(cfg, out, seed=4, env=env, show_progress=False, resume=True)
+    with pytest.raises(FileNotFoundError, match="no training checkpoint"):
+        train(cfg, tmp_path / "empty", seed=3, env=env, show_progress=False, resume=True)
