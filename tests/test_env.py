@@ -161,3 +161,21 @@ def test_scripted_controller_swings_up(env):
     run = jax.jit(jax.vmap(lambda k: episode(env, feedback(ctrl), None, k)[0]))
     returns = np.asarray(run(jax.random.split(jax.random.PRNGKey(0), 20)))
     assert returns.mean() >= 700, returns
+
+
+def test_brax_wrappers_accept_the_env(env):
+    from compact_jax.envs.wrappers import wrap_for_brax_training
+
+    wrapped = wrap_for_brax_training(env, episode_length=3)
+    state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
+    first_angle = np.asarray(state.info["angle"])
+    step = jax.jit(wrapped.step)
+    dones = []
+    for _ in range(3):
+        state = step(state, jnp.ones((2, 1)))
+        dones.append(np.asarray(state.done).tolist())
+    # truncation at episode_length, then the auto-reset restores the starting physics state
+    assert dones == [[0, 0], [0, 0], [1, 1]]
+    assert np.asarray(state.info["truncation"]).tolist() == [1, 1]
+    np.testing.assert_allclose(np.asarray(state.data.qpos[:, 0]), first_angle, atol=1e-6)
+    assert state.info["episode_metrics"]["sum_reward"].shape == (2,)

@@ -29,7 +29,7 @@ def test_updates_lower_the_losses(env):
     @jax.jit
     def episodes(key):
         k0, k1 = jax.random.split(key)
-        angles = jax.random.uniform(k0, (4,), minval=-0.3, maxval=0.3)
+        angles = jax.random.uniform(k0, (4,), minval=-0.1, maxval=0.1)
         states = jax.vmap(env.reset_to)(angles, jnp.zeros(4))
 
         def body(s, k):

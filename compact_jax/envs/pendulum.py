@@ -222,7 +222,9 @@ class PendulumSwingup:
         frame = self.render(data)
         obs = jnp.concatenate([state.obs[..., 3:], frame], axis=-1)
         done = jnp.where(valid, state.done, 1.0)
+        # Keep keys that wrappers (brax's EpisodeWrapper, AutoReset) put in ``info``.
         info = {
+            **state.info,
             "step": state.info["step"] + 1,
             "angle": _wrap_angle(data.qpos[0]),
             "angular_velocity": data.qvel[0],
