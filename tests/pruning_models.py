@@ -1,8 +1,9 @@
 """Toy Flax models for the pruning tests, each rebuildable at any width.
 
 Every model takes ``w``: ``{module path: features}``, the same mapping ``compact`` returns, so a compacted model
-is ``type(model)(w=widths)``. ``CASES`` lists ``(name, model, example input shapes, fn)`` where
-``fn(model)(params, *inputs)`` is the traced function.
+is ``type(model)(w=widths)``. ``CASES[name] = (model class, default widths, example input shapes, make_fn)``, where
+``make_fn(model)`` is the traced function ``fn(params, *inputs)``; ``build``, ``init`` and ``random_inputs`` assemble
+them.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from collections.abc import Mapping
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from compact_jax.pruning import KeptUnitsLayerNorm
 from compact_jax.search.closed_loop import told_closed_loop_fn
@@ -203,24 +205,43 @@ def build(case: str, widths: Mapping[str, int] | None = None):
     return model, make_fn(model), inputs
 
 
-def init(case: str, key: jax.Array):
-    """Params of ``case`` at its default widths, with random (non-zero) biases and norm parameters."""
+def abstract(shapes):
+    """float32 ``ShapeDtypeStruct``s for a nested dict of shape tuples."""
+    is_shape = lambda x: isinstance(x, tuple)  # noqa: E731
+    return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s, jnp.float32), shapes, is_leaf=is_shape)
+
+
+def random_params(like, seed: int):
+    """Random params shaped like ``like`` (arrays or ``ShapeDtypeStruct``s), drawn with NumPy (nothing compiles).
+
+    Kernels ~ N(0, 1/fan_in); norm scales ~ 1 + 0.3·N(0, 1); every other leaf (biases) ~ 0.3·N(0, 1): none is zero.
+    """
+    rng = np.random.default_rng(seed)
+    keyed, treedef = jax.tree_util.tree_flatten_with_path(like)
+    leaves = []
+    for keys, x in keyed:
+        name = str(getattr(keys[-1], "key", keys[-1]))
+        noise = rng.standard_normal(x.shape).astype(np.float32)
+        if name == "kernel":
+            leaves.append(noise / np.sqrt(max(1, int(np.prod(x.shape[:-1])))))
+        else:
+            leaves.append((1.0 if name == "scale" else 0.0) + 0.3 * noise)
+    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves])
+
+
+def init(case: str, seed: int = 0):
+    """Random params of ``case`` at its default widths."""
     model, _, inputs = build(case)
     init_args = inputs if case != "toy_told" else [inputs[0], inputs[1][0]]
-    params = model.init(key, *init_args)
-    leaves, treedef = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(jax.random.fold_in(key, 1), len(leaves))
-    leaves = [x + 0.3 * jax.random.normal(k, x.shape, x.dtype) for x, k in zip(leaves, keys)]
-    return jax.tree_util.tree_unflatten(treedef, leaves)
+    return random_params(jax.eval_shape(lambda: model.init(jax.random.key(0), *init_args)), seed)
 
 
-def random_inputs(case: str, key: jax.Array):
+def random_inputs(case: str, seed: int = 1):
+    """Random inputs of ``case``'s example shapes (pixels for uint8 inputs, standard normal otherwise)."""
+    rng = np.random.default_rng(seed)
     _, _, inputs = build(case)
-    keys = jax.random.split(key, len(inputs))
-    out = []
-    for k, x in zip(keys, inputs):
-        if x.dtype == jnp.uint8:
-            out.append(jax.random.randint(k, x.shape, 0, 256).astype(jnp.uint8))
-        else:
-            out.append(jax.random.normal(k, x.shape))
-    return out
+    return [
+        jnp.asarray(rng.integers(0, 256, x.shape), jnp.uint8) if x.dtype == jnp.uint8
+        else jnp.asarray(rng.standard_normal(x.shape), jnp.float32)
+        for x in inputs
+    ]

@@ -3,20 +3,23 @@ the TD-MPC TOLD model of the seed paper (COM-PACT, Table 2)."""
 
 from __future__ import annotations
 
+import json
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 import pruning_models as pm
 import pytest
 
 from compact_jax.pruning import COMPONENT, COUPLING, find_groups
+from experiments.pruning_groups import main as pruning_groups_main
+from experiments.pruning_groups import producer_params
 from compact_jax.search.closed_loop import told_closed_loop_fn, told_example_inputs
 
 
 def _groups(case):
     model, fn, inputs = pm.build(case)
-    return find_groups(fn, pm.init(case, jax.random.key(0)), *inputs)
+    return find_groups(fn, pm.init(case), *inputs)
 
 
 def _member(group, path, axis=None):
@@ -55,11 +58,27 @@ def test_conv_flatten_dense_uses_the_stride_map():
     assert conv1.params == 3 * 3 * 4 * 5 + 5 + 20 * 6
 
 
+@pytest.mark.parametrize("pool", [nn.max_pool, nn.avg_pool])
+def test_pooling_keeps_channels_apart_from_its_windows(pool):
+    class PoolNet(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            x = pool(nn.relu(nn.Conv(4, (3, 3), padding="SAME")(x)), (2, 2), strides=(2, 2))
+            return nn.Dense(2)(x.reshape((x.shape[0], -1)))
+
+    x = jnp.zeros((2, 4, 4, 3))
+    model = PoolNet()
+    params = pm.random_params(jax.eval_shape(lambda: model.init(jax.random.key(0), x)), 0)
+    (g,) = find_groups(lambda p, x: model.apply(p, x), params, x)
+    assert g.name == "Conv_0" and g.n_units == 4
+    assert _member(g, "Dense_0/kernel").unit_of_index == tuple(i % 4 for i in range(16))
+
+
 @pytest.mark.parametrize("kept_units", [True, False])
 def test_layer_norm_joins_the_group_of_the_layer_it_normalises(kept_units):
     model = pm.Norm(w=pm.CASES["norm"][1], kept_units=kept_units)
     x = jnp.zeros((2, 4))
-    params = model.init(jax.random.key(0), x)
+    params = pm.random_params(jax.eval_shape(lambda: model.init(jax.random.key(0), x)), 0)
     inp, mid = find_groups(lambda p, x: model.apply(p, x), params, x)
     assert {m.path for m in inp.members} == {"inp/kernel", "inp/bias", "norm/scale", "norm/bias", "mid/kernel"}
     assert {m.path for m in mid.members} == {"mid/kernel", "mid/bias", "out/kernel"}
@@ -86,7 +105,7 @@ def test_input_shared_by_several_mlps():
 def test_inputs_and_outputs_of_the_traced_function_are_not_prunable():
     model = pm.MLP(hidden=6, out=3)
     x = jnp.zeros((2, 4))
-    params = model.init(jax.random.key(0), x)
+    params = pm.random_params(jax.eval_shape(lambda: model.init(jax.random.key(0), x)), 0)
     (g,) = find_groups(lambda p, x: model.apply(p, x), params, x)
     assert g.name == "Dense_0" and g.n_units == 6
     # returning the hidden layer too fixes it: nothing is left to prune
@@ -95,12 +114,8 @@ def test_inputs_and_outputs_of_the_traced_function_are_not_prunable():
 
 def test_nested_jit_custom_jvp_and_scan_recurse():
     """A jitted block around a custom_jvp ReLU, and a scanned recurrent layer h ← tanh(x_t U + h W)."""
-    k = jax.random.split(jax.random.key(0), 4)
-    params = {
-        "cell": {"U": jax.random.normal(k[0], (3, 5)), "W": jax.random.normal(k[1], (5, 5))},
-        "head": {"kernel": jax.random.normal(k[2], (5, 4)), "bias": jnp.zeros(4)},
-        "out": {"kernel": jax.random.normal(k[3], (4, 1))},
-    }
+    shapes = {"cell": {"U": (3, 5), "W": (5, 5)}, "head": {"kernel": (5, 4), "bias": (4,)}, "out": {"kernel": (4, 1)}}
+    params = pm.random_params(pm.abstract(shapes), 0)
 
     @jax.jit
     def head(p, h):
@@ -126,16 +141,16 @@ def test_a_function_shared_by_two_layers_does_not_tie_them():
     """jax.nn.relu is one cached jaxpr for both layers: each call site must get its own nodes."""
     model = nn.Sequential([nn.Dense(6), jax.nn.relu, nn.Dense(6), jax.nn.relu, nn.Dense(1)])
     x = jnp.zeros((2, 6))
-    params = model.init(jax.random.key(0), x)
+    params = pm.random_params(jax.eval_shape(lambda: model.init(jax.random.key(0), x)), 0)
     groups = find_groups(lambda p, x: model.apply(p, x), params, x)
     assert [g.name for g in groups] == ["layers_0", "layers_2"]
 
 
 def test_components_from_a_mapping_or_a_callable():
     model, fn, inputs = pm.build("shared_input")
-    params = pm.init("shared_input", jax.random.key(0))
-    by_prefix = find_groups(fn, params, *inputs, components={"encoder": "enc", "mlp1": "heads", "mlp2": "heads",
-                                                             "mlp3": "raw"})
+    params = pm.init("shared_input")
+    spec = {"encoder": "enc", "mlp1": "heads", "mlp2": "heads", "mlp3": "raw"}
+    by_prefix = find_groups(fn, params, *inputs, components=spec)
     assert by_prefix["encoder"].components == ("enc", "heads")
     single = find_groups(fn, params, *inputs, components=lambda path: "all")
     assert all(g.kind == COMPONENT for g in single)
@@ -159,23 +174,11 @@ def test_unknown_primitive_raises_naming_it(body, name):
 # -- TD-MPC's TOLD (COM-PACT, Table 2) ----------------------------------------------------------------------------
 def _told_groups(preset: str, horizon: int = 2):
     from compact_jax.tdmpc.config import TDMPCConfig
-    from compact_jax.tdmpc.model import TOLD, init_params
+    from compact_jax.tdmpc.model import TOLD, abstract_params
 
     cfg = TDMPCConfig.preset(preset).model
-    params = init_params(cfg, jax.random.key(0))
+    params = pm.random_params(abstract_params(cfg), 0)
     return find_groups(told_closed_loop_fn(TOLD(cfg), horizon), params, *told_example_inputs(cfg, horizon)), params
-
-
-def _producer_params(groups, group) -> int:
-    """Parameters of the producing modules that vanish with the group (COM-PACT's Table 2 counts)."""
-    shapes = dict(zip(groups.leaf_paths, groups.leaf_shapes))
-    producers = {m.module for m in group.members if m.producer}
-    total = 0
-    for m in group.members:
-        if m.module in producers:
-            shape = shapes[m.path]
-            total += sum(u >= 0 for u in m.unit_of_index) * int(np.prod(shape)) // shape[m.axis]
-    return total
 
 
 def test_told_groups_match_the_architecture_and_the_papers_counts():
@@ -209,12 +212,12 @@ def test_told_groups_match_the_architecture_and_the_papers_counts():
     # Table 2 counts the producing layer: conv2-4 filters, each 512→512 layer, pi's first layer
     paper = {"encoder/Conv_1": 25_632, "encoder/Conv_2": 9_248, "encoder/Conv_3": 9_248, "pi/Dense_0": 26_112}
     paper |= {f"{h}/Dense_1": 262_656 for h in ("dynamics", "reward", "pi", "q1", "q2")}
-    assert {name: _producer_params(groups, groups[name]) for name in paper} == paper
+    assert {name: producer_params(groups, name) for name in paper} == paper
 
 
 def test_told_single_step_trace_leaves_the_dynamics_output_alone():
     from compact_jax.tdmpc.config import TDMPCConfig
-    from compact_jax.tdmpc.model import TOLD, init_params
+    from compact_jax.tdmpc.model import TOLD, abstract_params
 
     cfg = TDMPCConfig.tiny().model
     model = TOLD(cfg)
@@ -226,6 +229,61 @@ def test_told_single_step_trace_leaves_the_dynamics_output_alone():
         return r + jnp.minimum(q1, q2) + model.apply(p, z, method="pi")[..., 0], z1.sum()
 
     obs, actions = told_example_inputs(cfg)
-    single = find_groups(one_step, init_params(cfg, jax.random.key(0)), obs, actions[0])
+    single = find_groups(one_step, pm.random_params(abstract_params(cfg), 0), obs, actions[0])
     assert not any(m.path.startswith("dynamics/Dense_2") for m in single["encoder/Dense_0"].members)
     assert single["dynamics/Dense_2"].components == ("dynamics",)
+
+
+def test_cli_prints_the_table_and_writes_groups_json(tmp_path, capsys):
+    from compact_jax.tdmpc.checkpoint import save_agent
+    from compact_jax.tdmpc.config import TDMPCConfig
+    from compact_jax.tdmpc.model import abstract_params
+
+    cfg = TDMPCConfig.tiny()
+    save_agent(tmp_path / "agent", cfg, pm.random_params(abstract_params(cfg.model), 0))
+    result = pruning_groups_main(["--checkpoint", str(tmp_path / "agent"), "--out", str(tmp_path / "out")])
+    doc = json.loads((tmp_path / "out" / "groups.json").read_text())
+    assert set(doc) == {"total_params", "groups"} and len(doc["groups"]) == result["groups"] == 15
+    latent = doc["groups"][4]
+    assert set(latent) == {"name", "kind", "components", "members", "units", "params"}
+    assert latent["kind"] == "coupling" and latent["units"] == cfg.model.latent_dim
+    assert "q1/Dense_0/kernel" in latent["members"]
+    assert (tmp_path / "out" / "results.json").is_file() and (tmp_path / "out" / "groups.png").is_file()
+    assert "EncoderPi-Dyn.Rew.Q1Q2" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("cut", ["slice", "split"])
+def test_slicing_a_layer_apart_gives_one_group_per_slice(cut):
+    """h = Dense(8)(x); h[:, :5] feeds one head, h[:, 5:] another: two groups with offset index maps."""
+    shapes = {"h": (4, 8), "a": (5, 2), "b": (3, 2)}
+    params = pm.random_params(pm.abstract(shapes), 0)
+
+    def fn(p, x):
+        h = jnp.tanh(x @ p["h"])
+        first, second = (h[:, :5], h[:, 5:]) if cut == "slice" else jnp.split(h, [5], axis=1)
+        return first @ p["a"] + second @ p["b"]
+
+    first, second = find_groups(fn, params, jnp.zeros((2, 4)))
+    assert (first.name, second.name) == ("h#1", "h#2")
+    assert _member(first, "h").unit_of_index == (0, 1, 2, 3, 4, -1, -1, -1)
+    assert _member(second, "h").unit_of_index == (-1, -1, -1, -1, -1, 0, 1, 2)
+    assert {m.path for m in first.members} == {"h", "a"} and {m.path for m in second.members} == {"h", "b"}
+
+
+def test_the_mppi_plan_traces_to_the_same_groups_and_counts_its_flops():
+    """TD-MPC's whole planner (scans, top-k elites, gathers, random sampling) as the traced closed loop."""
+    from compact_jax.pruning import count_flops
+    from compact_jax.tdmpc.config import TDMPCConfig
+    from compact_jax.tdmpc.model import abstract_params
+    from compact_jax.tdmpc.planner import init_planner_state, plan, plan_flops
+
+    cfg = TDMPCConfig.tiny()
+    params = pm.random_params(abstract_params(cfg.model), 0)
+    args = (jnp.zeros(cfg.model.obs_shape, jnp.uint8), init_planner_state(cfg), jax.random.key(0))
+    fn = lambda p, obs, state, key: plan(p, obs, state, key, cfg)[0]  # noqa: E731
+    planned = find_groups(fn, params, *args)
+    rollout, _ = _told_groups("tiny")
+    assert _summary(planned) == _summary(rollout)
+    # matrix products (plan_flops) plus element-wise work (≈ 14 % at these toy widths, 1.5 % at full size), every
+    # scan iteration counted
+    assert plan_flops(cfg) < count_flops(fn, params, *args) < 1.2 * plan_flops(cfg)

@@ -24,13 +24,13 @@ def env():
 
 
 def test_updates_lower_the_losses(env):
-    """Real episodes started near upright (so rewards are non-zero), then 250 tiny-preset updates."""
+    """Real episodes of a spinning pendulum (so it passes upright and earns rewards), then 250 tiny updates."""
 
     @jax.jit
     def episodes(key):
         k0, k1 = jax.random.split(key)
-        angles = jax.random.uniform(k0, (4,), minval=-0.1, maxval=0.1)
-        states = jax.vmap(env.reset_to)(angles, jnp.zeros(4))
+        angles = jax.random.uniform(k0, (4,), minval=-jnp.pi, maxval=jnp.pi)
+        states = jax.vmap(env.reset_to)(angles, jnp.array([-12.0, -10.0, 10.0, 12.0]))
 
         def body(s, k):
             a = jax.random.uniform(k, (4, 1), minval=-1, maxval=1)
@@ -44,7 +44,7 @@ def test_updates_lower_the_losses(env):
     buf = create_buffer(4 * env.episode_length, env.episode_length, env.observation_size, 1, CFG.planner.horizon)
     buf = add_episodes(buf, *episodes(jax.random.key(0)))
     assert float(buf.rewards.sum()) > 0
-    probe = sample(buf, jax.random.key(1), 64, CFG.train.per_alpha, CFG.train.per_beta)
+    probe = sample(buf, jax.random.key(1), 256, CFG.train.per_alpha, CFG.train.per_beta)
 
     @jax.jit
     def losses(state):
@@ -58,7 +58,7 @@ def test_updates_lower_the_losses(env):
     after = losses(state)
     assert int(state.num_updates) == 250
     assert all(np.isfinite(float(v)) for v in metrics.values())
-    for name in ("total_loss", "reward_loss", "value_loss"):
+    for name in ("total_loss", "consistency_loss", "reward_loss", "value_loss"):
         assert float(after[name]) < 0.7 * float(before[name]), (name, float(before[name]), float(after[name]))
 
 

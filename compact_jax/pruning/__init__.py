@@ -16,7 +16,7 @@ from compact_jax.pruning.groups import find_groups
 from compact_jax.pruning.importance import METHODS, rank, unit_scores
 from compact_jax.pruning.io import load_compacted, save_compacted
 from compact_jax.pruning.layers import KeptUnitsLayerNorm
-from compact_jax.pruning.masks import make_masks
+from compact_jax.pruning.masks import make_masks, unit_masks
 from compact_jax.pruning.paths import leaf_paths
 from compact_jax.pruning.sparsity import coefficients_for_sparsity, removed_params, sparsity
 from compact_jax.pruning.types import COMPONENT, COUPLING, Group, GroupMember, GroupSet, PruningPlan
@@ -45,5 +45,6 @@ __all__ = [
     "removed_params",
     "save_compacted",
     "sparsity",
+    "unit_masks",
     "unit_scores",
 ]

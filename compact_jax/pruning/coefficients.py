@@ -22,53 +22,66 @@ from compact_jax.pruning.types import Group, GroupSet
 _TOLERANCE = 1e-4
 
 
-def check_coefficients(groups: GroupSet, c) -> jax.Array:
-    """``c`` as a float32 vector with one entry per group.
+def check_coefficients(groups: GroupSet, c) -> np.ndarray | jax.Array:
+    """``c`` as a float32 vector with one entry per group: a NumPy array when concrete, traced otherwise.
 
     A wrong length raises ``ValueError``; so does a concrete entry that is NaN or outside [0, 1], naming its group.
     Traced values (under ``jit``/``vmap``) cannot be checked: they are clipped to [0, 1], and NaN prunes nothing.
     """
-    c = jnp.asarray(c, jnp.float32)
-    if c.shape != (len(groups),):
-        raise ValueError(
-            f"c must have shape ({len(groups)},), one coefficient per group {list(groups.names)}; got shape {c.shape}"
-        )
     if isinstance(c, jax.core.Tracer):
+        if c.shape != (len(groups),):
+            raise ValueError(_shape_message(groups, c.shape))
+        c = c.astype(jnp.float32)
         return jnp.where(jnp.isnan(c), 0.0, jnp.clip(c, 0.0, 1.0))
-    for i, v in enumerate(np.asarray(c)):
+    values = np.asarray(c, np.float64)
+    if values.shape != (len(groups),):
+        raise ValueError(_shape_message(groups, values.shape))
+    for i, v in enumerate(values):
         if not 0.0 <= v <= 1.0:  # False for NaN too
-            raise ValueError(f"c[{i}] = {v} for group {groups.names[i]!r} must be a number in [0, 1]")
-    return c
+            raise ValueError(f"c[{i}] = {v:g} for group {groups.names[i]!r} must be a number in [0, 1]")
+    return values.astype(np.float32)
 
 
-def n_removed(group: Group, c_i: jax.Array) -> jax.Array:
+def _shape_message(groups: GroupSet, shape) -> str:
+    return f"c must have shape ({len(groups)},), one coefficient per group {list(groups.names)}; got shape {shape}"
+
+
+def _xp(c):
+    """NumPy for concrete coefficients (what ``check_coefficients`` returns for them), jax.numpy for traced ones."""
+    return np if isinstance(c, (np.ndarray, np.generic)) else jnp
+
+
+def n_removed(group: Group, c_i):
     """How many of ``group``'s units coefficient ``c_i`` removes."""
+    xp = _xp(c_i)
     n = group.n_units
-    return jnp.minimum(jnp.floor(c_i * n + _TOLERANCE), n - 1).astype(jnp.int32)
+    return xp.minimum(xp.floor(c_i * np.float32(n) + np.float32(_TOLERANCE)), n - 1).astype(np.int32)
 
 
-def keep_units(group: Group, c_i: jax.Array) -> jax.Array:
+def keep_units(group: Group, c_i):
     """Boolean ``(n_units,)``: the units that stay."""
-    return jnp.asarray(group.rank, jnp.int32) >= n_removed(group, c_i)
+    return np.asarray(group.rank, np.int32) >= n_removed(group, c_i)
 
 
-def axis_keeps(groups: GroupSet, c: jax.Array) -> dict[tuple[str, int], jax.Array]:
+def axis_keeps(groups: GroupSet, c) -> dict[tuple[str, int], np.ndarray | jax.Array]:
     """For each parameter axis some group touches, a boolean vector of the indices that stay.
 
-    ``c`` must already be checked (``check_coefficients``). Indices of an axis outside every group stay.
+    ``c`` must come from ``check_coefficients``: NumPy in, NumPy out (no compilation); traced in, traced out.
+    Indices of an axis outside every group stay.
     """
-    keeps: dict[tuple[str, int], jax.Array] = {}
+    xp = _xp(c)
+    keeps: dict = {}
     for i, group in enumerate(groups):
         units = keep_units(group, c[i])
         for m in group.members:
             uoi = np.asarray(m.unit_of_index)
-            keep = jnp.where(uoi >= 0, units[np.maximum(uoi, 0)], True)
+            keep = xp.where(uoi >= 0, units[np.maximum(uoi, 0)], True)
             key = (m.path, m.axis)
             keeps[key] = keeps[key] & keep if key in keeps else keep
     return keeps
 
 
-def concrete_coefficients(groups: GroupSet, c) -> jax.Array:
+def concrete_coefficients(groups: GroupSet, c) -> np.ndarray:
     """``check_coefficients`` for callers that need actual values (compaction, FLOPs): a traced ``c`` is an error."""
     if isinstance(c, jax.core.Tracer):
         raise ValueError("this needs concrete coefficients; it cannot run under jit/vmap with a traced c")
@@ -78,4 +91,4 @@ def concrete_coefficients(groups: GroupSet, c) -> jax.Array:
 def kept_units(groups: GroupSet, c) -> list[np.ndarray]:
     """The original indices of the units each group keeps, in increasing order."""
     c = concrete_coefficients(groups, c)
-    return [np.flatnonzero(np.asarray(keep_units(g, c[i]))) for i, g in enumerate(groups)]
+    return [np.flatnonzero(keep_units(g, c[i])) for i, g in enumerate(groups)]

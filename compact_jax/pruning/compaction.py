@@ -47,10 +47,10 @@ def compact(groups: GroupSet, params, c) -> tuple[object, dict[str, int]]:
     kept = _kept_indices(groups, c)
     out = []
     for path, leaf in zip(groups.leaf_paths, leaves):
-        x = jnp.asarray(leaf)
+        x = np.asarray(leaf)
         for axis in range(x.ndim):
             if (path, axis) in kept:
-                x = jnp.take(x, kept[(path, axis)], axis=axis)
-        out.append(x)
+                x = np.take(x, kept[(path, axis)], axis=axis)
+        out.append(jnp.asarray(x))
     small = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(params), out)
     return small, module_widths(groups.leaf_paths, [x.shape for x in out])

@@ -84,11 +84,8 @@ class DimGraph:
         self.fix(*dims)
 
     def product(self, flat: np.ndarray, factors: tuple[np.ndarray, ...]) -> None:
-        """Flat index ``i`` is the row-major tuple of indices of ``factors`` (each of size > 1)."""
-        if len(factors) == 1:
-            self.tie(flat, factors[0])
-        else:
-            self._products.append((flat, factors))
+        """Flat index ``i`` is the row-major tuple of indices of ``factors`` (two or more, each of size > 1)."""
+        self._products.append((flat, factors))
 
     def mark_producer(self, ax: np.ndarray, time: int) -> None:
         """``ax`` is an output (free) axis of a contraction operand, met at equation number ``time``."""

@@ -25,7 +25,9 @@ def _check_fits(params, plan: PruningPlan, where: str) -> None:
     if tuple(paths) != plan.groups.leaf_paths:
         missing = sorted(set(plan.groups.leaf_paths) - set(paths))
         extra = sorted(set(paths) - set(plan.groups.leaf_paths))
-        raise ValueError(f"{where}: params do not match the plan's tree (missing {missing[:5]}, unexpected {extra[:5]})")
+        raise ValueError(
+            f"{where}: params do not match the plan's tree (missing {missing[:5]}, unexpected {extra[:5]})"
+        )
     expected = compacted_shapes(plan.groups, plan.coefficients)
     for path, leaf, shape in zip(paths, jax.tree_util.tree_leaves(params), expected):
         if tuple(leaf.shape) != shape:

@@ -11,10 +11,12 @@ may *alias* an operand axis: same nodes, the cheapest identity tie).
   longer one ties nothing. Comparisons and ``select_n`` are element-wise too (``jnp.where``, ELU, ``min``/``max`` of
   two branches).
 - Reductions (``reduce_sum``, ``reduce_max``, ...) drop the reduced axes: removing a unit removes one term (a
-  LayerNorm's mean and variance over its units couple nothing). ``argmax``/``argmin``, ``sort``, ``top_k``,
+  LayerNorm's mean and variance over its units couple nothing). Pooling (``reduce_window_*``) keeps channels and
+  fixes its windows. ``argmax``/``argmin``, ``sort``, ``top_k``,
   ``iota`` and dynamic slices fix the axes whose *positions* carry meaning.
 - Structure: ``broadcast_in_dim``, ``reshape`` (products: the stride map), ``squeeze``, ``transpose``,
-  ``concatenate`` (offsets), ``pad``, ``slice`` and ``split`` (offsets and strides), ``rev``.
+  ``concatenate`` (offsets), ``pad``, ``slice`` and ``split`` (offsets and strides), ``rev``; ``gather`` and
+  ``scatter`` pass axes taken whole and fix indexed ones (elite selection in a planner).
 - Calls (``jit``, ``custom_jvp_call``, ``custom_vjp_call``, ``closed_call``, ``remat``) and ``scan`` recurse into
   their jaxprs, instantiated afresh at every call site; a scan ties its carry in to its carry out.
 - Random-number primitives only see keys and data: they fix everything they touch.
@@ -137,6 +139,25 @@ def _reduce(ctx, eqn, ins):
     axes = _axes(eqn.params["axes"], len(x))
     ctx.cost(1, x)
     return [tuple(ax for i, ax in enumerate(x) if i not in axes)]
+
+
+def _reduce_window(ctx, eqn, ins):
+    """Pooling: axes the window leaves alone (size 1, stride 1, no padding or dilation) pass through; pooled
+    (spatial) axes are windows, fixed like a convolution's."""
+    (x,) = ins
+    p = eqn.params
+    shape = _shape(eqn.outvars[0])
+    out = []
+    for a, ax in enumerate(x):
+        untouched = (p["window_dimensions"][a], p["window_strides"][a], tuple(p["padding"][a]),
+                     p["base_dilation"][a], p["window_dilation"][a]) == (1, 1, (0, 0), 1, 1)
+        if untouched:
+            out.append(ax)
+        else:
+            out.append(ctx.graph.axis(shape[a]))
+            ctx.graph.fix(ax, out[-1])
+    ctx.cost(int(np.prod(p["window_dimensions"])), tuple(out))
+    return [tuple(out)]
 
 
 def _arg_reduce(ctx, eqn, ins):
@@ -342,6 +363,59 @@ def _rev(ctx, eqn, ins):
     return [tuple(ax[::-1] if i in dims else ax for i, ax in enumerate(x))]
 
 
+def _gather(ctx, eqn, ins):
+    """``x[idx]``-style gathers: operand axes taken whole pass through to the output; indexed, collapsed and cut
+    axes are positional (fixed); the index array's batch axes become the output's batch axes."""
+    operand, indices = ins[0], ins[1]
+    dn = eqn.params["dimension_numbers"]
+    g = ctx.graph
+    shape = _shape(eqn.outvars[0])
+    positional = set(dn.start_index_map) | set(dn.collapsed_slice_dims) | set(dn.operand_batching_dims)
+    windows = [a for a in range(len(operand)) if a not in dn.collapsed_slice_dims and a not in dn.operand_batching_dims]
+    out: list[np.ndarray | None] = [None] * len(shape)
+    for a in range(len(operand)):
+        whole = a not in positional and eqn.params["slice_sizes"][a] == operand[a].size
+        if not whole:
+            g.fix(operand[a])
+        if a in windows:
+            d = dn.offset_dims[windows.index(a)]
+            if whole:
+                out[d] = operand[a]
+            else:
+                out[d] = g.axis(shape[d])
+                g.fix(out[d])
+    batch = [d for d in range(len(shape)) if d not in dn.offset_dims]
+    for ax, d in zip(indices[:-1], batch):
+        out[d] = ax
+    g.fix(indices[-1])
+    return [tuple(out)]
+
+
+def _scatter(flops: int) -> Rule:
+    """``x.at[idx].set(y)`` and friends: update axes written whole tie to the operand's; indexed, inserted and cut
+    axes are positional (fixed). ``flops`` per update element (1 for scatter-add and the like)."""
+
+    def rule(ctx, eqn, ins):
+        operand, indices, updates = ins[0], ins[1], ins[2]
+        dn = eqn.params["dimension_numbers"]
+        g = ctx.graph
+        positional = set(dn.scatter_dims_to_operand_dims) | set(dn.inserted_window_dims) | set(dn.operand_batching_dims)
+        windows = [
+            a for a in range(len(operand)) if a not in dn.inserted_window_dims and a not in dn.operand_batching_dims
+        ]
+        for a, d in zip(windows, dn.update_window_dims):
+            if a not in positional and updates[d].size == operand[a].size:
+                g.tie(updates[d], operand[a])
+            else:
+                g.fix(updates[d], operand[a])
+        g.fix(*(updates[d] for d in range(len(updates)) if d not in dn.update_window_dims))
+        g.fix(*(operand[a] for a in positional), *indices)
+        ctx.cost(flops, updates)
+        return [operand]
+
+    return rule
+
+
 # -- calls and loops --------------------------------------------------------------------------------------------------
 def _open(sub) -> core.Jaxpr:
     return sub.jaxpr if isinstance(sub, core.ClosedJaxpr) else sub
@@ -395,6 +469,9 @@ RULES: dict[str, Rule] = {
     "reduce_and": _reduce,
     "reduce_or": _reduce,
     "reduce_xor": _reduce,
+    "reduce_window_sum": _reduce_window,
+    "reduce_window_max": _reduce_window,
+    "reduce_window_min": _reduce_window,
     "argmax": _arg_reduce,
     "argmin": _arg_reduce,
     "cumsum": _cumulative,
@@ -416,6 +493,12 @@ RULES: dict[str, Rule] = {
     "dynamic_slice": _dynamic_slice,
     "dynamic_update_slice": _dynamic_update_slice,
     "rev": _rev,
+    "gather": _gather,
+    "scatter": _scatter(0),
+    "scatter-add": _scatter(1),
+    "scatter-mul": _scatter(1),
+    "scatter-min": _scatter(1),
+    "scatter-max": _scatter(1),
     "scan": _scan,
 }
 

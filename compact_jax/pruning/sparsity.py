@@ -21,21 +21,21 @@ from compact_jax.pruning.types import Group, GroupSet
 def removed_params(groups: GroupSet, c) -> jax.Array:
     """Number of parameters coefficients ``c`` remove (int32)."""
     keeps = axis_keeps(groups, check_coefficients(groups, c))
-    removed = jnp.zeros((), jnp.int32)
+    removed = 0
     for path, shape in zip(groups.leaf_paths, groups.leaf_shapes):
         if not any((path, a) in keeps for a in range(len(shape))):
             continue
-        kept = jnp.ones((), jnp.int32)
+        kept = 1
         for axis, n in enumerate(shape):
-            kept = kept * (keeps[(path, axis)].sum(dtype=jnp.int32) if (path, axis) in keeps else n)
+            kept = kept * (keeps[(path, axis)].sum(dtype=np.int32) if (path, axis) in keeps else n)
         removed = removed + (math.prod(shape) - kept)
-    return removed
+    return jnp.asarray(removed, jnp.int32)
 
 
 def sparsity(groups: GroupSet, params, c) -> jax.Array:
     """Removed parameters / total parameters (float32), for ``params`` of the shapes ``groups`` were found for."""
     check_params(groups, params)
-    return removed_params(groups, c).astype(jnp.float32) / groups.total_params
+    return removed_params(groups, c).astype(jnp.float32) / np.float32(groups.total_params)
 
 
 def coefficients_for_sparsity(
@@ -57,16 +57,27 @@ def coefficients_for_sparsity(
         chosen = [groups.index(name) for name in which]
     if not chosen:
         raise ValueError("no group chosen to prune")
-    # sparsity under a uniform coefficient only changes at u = k / n_units of some chosen group
+    # sparsity under a uniform coefficient u only changes at u = k / n_units of a chosen group, and never decreases:
+    # bisect for the first step that reaches the target
     steps = np.unique(np.concatenate([np.arange(groups[i].n_units) / groups[i].n_units for i in chosen]))
-    candidates = np.zeros((steps.size, len(groups)), np.float32)
-    candidates[:, chosen] = steps[:, None]
-    removed = np.asarray(jax.jit(jax.vmap(lambda c: removed_params(groups, c)))(candidates))
-    reached = np.flatnonzero(removed >= target * groups.total_params)
-    if not reached.size:
+
+    def coefficients(u: float) -> np.ndarray:
+        c = np.zeros(len(groups), np.float32)
+        c[chosen] = u
+        return c
+
+    def reaches(u: float) -> bool:
+        return int(removed_params(groups, coefficients(u))) >= target * groups.total_params
+
+    if not reaches(steps[-1]):
+        most = int(removed_params(groups, coefficients(steps[-1]))) / groups.total_params
         names = [groups.names[i] for i in chosen]
-        raise ValueError(
-            f"target sparsity {target} is out of reach: pruning {names} removes at most "
-            f"{removed.max() / groups.total_params:.4f}"
-        )
-    return candidates[reached[0]]
+        raise ValueError(f"target sparsity {target} is out of reach: pruning {names} removes at most {most:.4f}")
+    lo, hi = 0, steps.size - 1  # reaches(steps[hi]) holds
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if reaches(steps[mid]):
+            hi = mid
+        else:
+            lo = mid + 1
+    return coefficients(steps[hi])

@@ -26,6 +26,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from compact_jax.pruning.layers import KeptUnitsLayerNorm
 from compact_jax.tdmpc.config import ModelConfig
 
 _LINEAR_INIT = nn.initializers.orthogonal(1.0)
@@ -75,7 +76,8 @@ class MLP(nn.Module):
 class QFunction(nn.Module):
     """TD-MPC's Q-function: Linear, LayerNorm, tanh, Linear, ELU, Linear(1), last layer zero-initialised.
 
-    The norm's parameters are ``LayerNorm_0/{scale,bias}`` (PyTorch eps 1e-5).
+    The norm is ``KeptUnitsLayerNorm`` (``LayerNorm_0/{scale,bias}``, PyTorch's eps 1e-5): on a dense model it is
+    ``nn.LayerNorm``; its statistics skip units whose scale is zero, so a param-masked model equals its compacted one.
     """
 
     hidden_dim: int
@@ -84,7 +86,7 @@ class QFunction(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         x = nn.Dense(self.hidden_dim, kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x)
-        x = jnp.tanh(nn.LayerNorm(epsilon=self.eps, name="LayerNorm_0")(x))
+        x = jnp.tanh(KeptUnitsLayerNorm(epsilon=self.eps, name="LayerNorm_0")(x))
         x = nn.elu(nn.Dense(self.hidden_dim, kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x))
         return nn.Dense(1, kernel_init=_ZERO, bias_init=_ZERO)(x)[..., 0]
 

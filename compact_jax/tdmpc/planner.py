@@ -47,7 +47,7 @@ def init_planner_state(cfg: TDMPCConfig, batch_shape: tuple[int, ...] = ()) -> P
     )
 
 
-@partial(jax.jit, static_argnames=("cfg", "horizon", "explore"))
+@partial(jax.jit, static_argnames=("cfg", "horizon"))
 def plan(
     params,
     obs: jax.Array,
@@ -57,7 +57,7 @@ def plan(
     *,
     horizon: int | None = None,
     min_std: float | jax.Array | None = None,
-    explore: bool = False,
+    explore: bool | jax.Array = False,
 ) -> tuple[jax.Array, PlannerState]:
     """One MPPI step: ``(action, next_state)`` for one observation ``obs`` (28, 28, 9) uint8.
 
@@ -71,7 +71,8 @@ def plan(
         horizon schedule plans shorter horizons early in training.
       min_std: lower clamp of the sampling std (default ``cfg.planner.min_std``); TD-MPC clamps at its
         exploration schedule (0.5 → 0.05) while training. May be traced.
-      explore: add Gaussian noise of the final std to the action (TD-MPC's training-mode exploration).
+      explore: add Gaussian noise of the final std to the action (TD-MPC's training-mode exploration). May be
+        traced, so collection and evaluation share one compiled planner.
 
     Returns:
       ``action`` of shape ``(action_dim,)`` in [-1, 1] and the next ``PlannerState``.
@@ -146,9 +147,8 @@ def plan(
 
     pick = jax.random.categorical(k_pick, jnp.log(score))
     action = elite_actions[0, pick]
-    if explore:
-        action = action + std[0] * jax.random.normal(k_noise, action.shape)
-    action = jnp.clip(action, -1.0, 1.0)
+    noise = std[0] * jax.random.normal(k_noise, action.shape)
+    action = jnp.clip(jnp.where(explore, action + noise, action), -1.0, 1.0)
 
     next_mean = jnp.zeros_like(state.mean).at[:h].set(mean)
     return action, PlannerState(mean=next_mean, first=jnp.zeros_like(state.first))

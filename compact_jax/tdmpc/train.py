@@ -23,6 +23,7 @@ import dataclasses
 import math
 import shutil
 import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -92,19 +93,11 @@ def updates_per_round(cfg: TDMPCConfig, episode_length: int) -> int:
     return max(1, round(steps_per_round(cfg, episode_length) * cfg.train.updates_per_step))
 
 
-@jax.jit
-def _frames_of(episodes: Episodes) -> jax.Array:
-    """Buffer layout (N, T + 3, H, W, 3) of a batch of episodes."""
-    stack = episodes.first_obs.shape[-1] // episodes.frames.shape[-1]
-    return jax.vmap(lambda o, f: episode_frames(o, f, stack), in_axes=(0, 1))(episodes.first_obs, episodes.frames)
-
-
-def _store(buffer: ReplayBuffer, episodes: Episodes) -> ReplayBuffer:
-    return add_episodes(buffer, _frames_of(episodes), jnp.swapaxes(episodes.actions, 0, 1),
-                        jnp.swapaxes(episodes.rewards, 0, 1))
-
-
-_store_jit = jax.jit(_store, donate_argnums=0)
+@partial(jax.jit, donate_argnums=0)
+def store(buffer: ReplayBuffer, episodes: Episodes) -> ReplayBuffer:
+    """Add a batch of collected episodes to the buffer (donated)."""
+    frames = jax.vmap(partial(episode_frames, frame_stack=buffer.frame_stack))(episodes.first_obs, episodes.frames)
+    return add_episodes(buffer, frames, episodes.actions, episodes.rewards)
 
 
 def new_buffer(cfg: TDMPCConfig, env) -> ReplayBuffer:
@@ -229,12 +222,11 @@ class Trainer:
     def collect(self) -> Episodes:
         p, tc = self.progress, self.cfg.train
         key = jax.random.fold_in(jax.random.fold_in(self.round_key, p.rounds), 0)
+        keys = jax.random.split(key, tc.num_envs)
         if p.env_step < tc.seed_steps:
-            return agent_episodes(self.state.params, key, env=self.env, cfg=self.cfg, num_envs=tc.num_envs,
-                                  controller="random")
-        return agent_episodes(self.state.params, key, std_at(self.cfg, p.env_step), env=self.env,
-                              cfg=self.collect_cfg, num_envs=tc.num_envs, controller="plan",
-                              horizon=horizon_at(self.cfg, p.env_step), explore=True)
+            return agent_episodes(self.state.params, keys, env=self.env, cfg=self.cfg, controller="random")
+        return agent_episodes(self.state.params, keys, std_at(self.cfg, p.env_step), True, env=self.env,
+                              cfg=self.collect_cfg, controller="plan", horizon=horizon_at(self.cfg, p.env_step))
 
     def learn(self) -> dict[str, float] | None:
         """The updates owed for the data collected so far (none during the seed steps)."""
@@ -257,7 +249,7 @@ class Trainer:
         """Collect, store, learn; returns the round's log row (without evaluation)."""
         start = time.perf_counter()
         episodes = self.collect()
-        self.buffer = _store_jit(self.buffer, episodes)
+        self.buffer = store(self.buffer, episodes)
         p = self.progress
         p.env_step += steps_per_round(self.cfg, self.length)
         p.episodes += self.cfg.train.num_envs
@@ -274,9 +266,9 @@ class Trainer:
         """Returns of ``eval_episodes`` planning episodes (no exploration noise, full planner)."""
         p, tc = self.progress, self.cfg.train
         start = time.perf_counter()
-        episodes = agent_episodes(self.state.params, jax.random.fold_in(self.eval_key, p.env_step),
-                                  std_at(self.cfg, p.env_step), env=self.env, cfg=self.cfg,
-                                  num_envs=tc.eval_episodes, controller="plan", horizon=horizon_at(self.cfg, p.env_step))
+        keys = jax.random.split(jax.random.fold_in(self.eval_key, p.env_step), tc.eval_episodes)
+        episodes = agent_episodes(self.state.params, keys, std_at(self.cfg, p.env_step), False, env=self.env,
+                                  cfg=self.cfg, controller="plan", horizon=horizon_at(self.cfg, p.env_step))
         returns = np.asarray(episodes.returns, np.float64)
         p.wall_time += time.perf_counter() - start
         p.last_eval_step = p.env_step

@@ -162,7 +162,7 @@ def update(state: TrainState, batch: Batch, key: jax.Array, cfg: TDMPCConfig) ->
         "value_loss": aux["value_loss"],
         "pi_loss": pi_loss,
         "total_loss": aux["total_loss"],
-        "grad_norm": optax.global_norm(grads),
+        "grad_norm": optax.tree.norm(grads),
     }
     new_state = TrainState(
         params=params,

@@ -1,0 +1,167 @@
+"""The evaluation contract of the coefficient search: Lyapunov traces of closed-loop episodes (COM-PACT,
+Sec. "Performance Evaluation Function").
+
+A controller (dense or pruned TOLD params) swings the MJX pendulum up from pixels; every observation is *also*
+encoded by the dense **reference** encoder and scored by the Lyapunov function V trained on that encoder's latents,
+so every controller, pruned or not, is judged in the same coordinates. Only V, the hinge angle and the reward come
+back per step (a ``lax.scan`` carries the pixels), so a population of controllers × episodes × steps stays small.
+
+Controller modes (``make_controller``):
+
+- ``"policy"``: TD-MPC's policy alone, ``a = tanh(μ_π(h(obs)))`` — cheap; what the population search uses;
+- ``"plan"``: the full MPPI planner (``compact_jax.tdmpc.planner.plan``), warm-started within each episode —
+  Hansen et al. 2022's agent, ≈ 400× the compute per step.
+
+``closed_loop_v`` runs ``K`` episodes (one per key) of one controller; ``population_closed_loop_v`` vmaps it over a
+leading population axis of the controller's params. Both are jitted; the environment, configs and mode are static.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from compact_jax.envs.pendulum import PendulumSwingup, State
+from compact_jax.envs.rollout import Controller, episode
+from compact_jax.lyapunov.model import LyapunovConfig, lyapunov_value
+from compact_jax.tdmpc.config import ModelConfig, TDMPCConfig
+from compact_jax.tdmpc.model import TOLD
+from compact_jax.tdmpc.planner import init_planner_state, plan, policy_action
+
+MODES = ("policy", "plan")
+
+
+@struct.dataclass
+class ClosedLoopTrace:
+    """Per-episode traces: ``v`` and ``angle`` (rad, 0 = upright) at steps 0 … T, shape ``(..., K, T+1)``
+    (step 0 is the initial state), and ``reward`` of each step, ``(..., K, T)``."""
+
+    v: jax.Array
+    angle: jax.Array
+    reward: jax.Array
+
+
+def encode(model_cfg: ModelConfig, params, obs: jax.Array) -> jax.Array:
+    """The TOLD encoder ``z = h(obs)`` for any leading batch shape."""
+    return TOLD(model_cfg).apply(params, obs, method=TOLD.encode)
+
+
+def make_controller(ctrl_params, cfg: TDMPCConfig, mode: str) -> tuple[Controller, Any]:
+    """``(act, initial carry)`` of a TD-MPC controller in ``mode`` (``"policy"`` or ``"plan"``) for one
+    environment, in ``compact_jax.envs.rollout``'s ``act(carry, state, key) -> (action, carry)`` form."""
+    if mode == "policy":
+
+        def act_policy(carry, state, key):
+            del key
+            return policy_action(ctrl_params, state.obs, cfg), carry
+
+        return act_policy, ()
+    if mode == "plan":
+
+        def act_plan(carry, state, key):
+            return plan(ctrl_params, state.obs, carry, key, cfg)
+
+        return act_plan, init_planner_state(cfg)
+    raise ValueError(f"unknown controller mode {mode!r}; choose one of {MODES}")
+
+
+def trace_episode(
+    env: PendulumSwingup,
+    act: Controller,
+    carry: Any,
+    initial_state: State,
+    key: jax.Array,
+    features: Callable[[State], Any],
+    length: int | None = None,
+) -> tuple[Any, jax.Array]:
+    """One episode from ``initial_state``: ``(features of the states 0 … T stacked on axis 0, rewards (T,))``.
+
+    ``features(state)`` picks what to keep per step (e.g. the reference latent, or V of it, and the angle).
+    """
+
+    def observe(state, action):
+        del action
+        return {"features": features(state), "reward": state.reward}
+
+    _, trace = episode(env, act, carry, key, initial_state=initial_state, observe=observe, length=length)
+    stacked = jax.tree.map(lambda first, rest: jnp.concatenate([first[None], rest]), features(initial_state),
+                           trace["features"])
+    return stacked, trace["reward"]
+
+
+def _v_features(ref_params, v_variables, cfg: TDMPCConfig, lyap_cfg: LyapunovConfig):
+    def features(state):
+        z = encode(cfg.model, ref_params, state.obs)
+        return {"v": lyapunov_value(lyap_cfg, v_variables, z), "angle": state.info["angle"]}
+
+    return features
+
+
+def _closed_loop_v(ref_params, ctrl_params, v_variables, keys, *, env, cfg, lyap_cfg, mode, length):
+    act, carry = make_controller(ctrl_params, cfg, mode)
+    features = _v_features(ref_params, v_variables, cfg, lyap_cfg)
+
+    def one(key):
+        k_reset, k_act = jax.random.split(key)
+        stacked, reward = trace_episode(env, act, carry, env.reset(k_reset), k_act, features, length)
+        return ClosedLoopTrace(v=stacked["v"], angle=stacked["angle"], reward=reward)
+
+    return jax.vmap(one)(keys)
+
+
+_STATIC = ("env", "cfg", "lyap_cfg", "mode", "length")
+
+
+@partial(jax.jit, static_argnames=_STATIC)
+def closed_loop_v(
+    ref_params,
+    ctrl_params,
+    v_variables,
+    keys: jax.Array,
+    *,
+    env: PendulumSwingup,
+    cfg: TDMPCConfig,
+    lyap_cfg: LyapunovConfig,
+    mode: str = "policy",
+    length: int | None = None,
+) -> ClosedLoopTrace:
+    """``K = len(keys)`` closed-loop episodes of the controller ``ctrl_params``, scored through the dense reference.
+
+    Args:
+      ref_params: the dense reference agent's TOLD variables (only its encoder is used).
+      ctrl_params: the controller's TOLD variables (same architecture; pruned units zeroed).
+      v_variables: the Lyapunov function's variables (``LyapunovNet(lyap_cfg)``).
+      keys: ``(K,)`` PRNG keys; episode ``k`` starts at ``env.reset(split(keys[k])[0])``, so fixed keys give every
+        controller the same starts.
+      env, cfg, lyap_cfg: the environment and configs (static).
+      mode: ``"policy"`` or ``"plan"`` (static, see the module docstring).
+      length: steps per episode (static; default ``env.episode_length`` = 125).
+
+    Returns:
+      ``ClosedLoopTrace`` with ``v``, ``angle`` of shape ``(K, T+1)`` and ``reward`` ``(K, T)``.
+    """
+    return _closed_loop_v(ref_params, ctrl_params, v_variables, keys, env=env, cfg=cfg, lyap_cfg=lyap_cfg,
+                          mode=mode, length=length)
+
+
+@partial(jax.jit, static_argnames=_STATIC)
+def population_closed_loop_v(
+    ref_params,
+    population_params,
+    v_variables,
+    keys: jax.Array,
+    *,
+    env: PendulumSwingup,
+    cfg: TDMPCConfig,
+    lyap_cfg: LyapunovConfig,
+    mode: str = "policy",
+    length: int | None = None,
+) -> ClosedLoopTrace:
+    """``closed_loop_v`` for ``P`` controllers at once: ``population_params`` has a leading axis ``P`` on every
+    leaf; every controller runs the same ``K`` starts. Returns traces of shape ``(P, K, T+1)`` / ``(P, K, T)``."""
+    run = partial(_closed_loop_v, env=env, cfg=cfg, lyap_cfg=lyap_cfg, mode=mode, length=length)
+    return jax.vmap(run, in_axes=(None, 0, None, None))(ref_params, population_params, v_variables, keys)
