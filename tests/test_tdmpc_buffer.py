@@ -36,7 +36,7 @@ def recorded():
 
 def _filled(env, obs, actions, rewards, capacity_steps=None):
     buf = create_buffer(capacity_steps or 4 * env.episode_length, env.episode_length, env.observation_size, 1, HORIZON)
-    frames = jax.vmap(lambda o, f: episode_frames(o, f, 3), in_axes=(1, 1))(obs[0], obs[1:, ..., -3:])
+    frames = jax.vmap(lambda o, f: episode_frames(o, f, 3), in_axes=(0, 1))(obs[0], obs[1:, ..., -3:])
     return add_episodes(buf, frames, jnp.swapaxes(actions, 0, 1), jnp.swapaxes(rewards, 0, 1))
 
 

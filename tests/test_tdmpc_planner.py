@@ -54,16 +54,16 @@ def test_planner_prefers_the_better_action():
 
 def test_vmap_over_a_population_of_controllers_equals_a_loop_and_compiles_once():
     pop = 3
-    population = jax.vmap(lambda k: init_params(CFG.model, k))(jax.random.split(jax.random.key(3), pop))
+    members = [init_params(CFG.model, jax.random.key(30 + i)) for i in range(pop)]
+    population = jax.tree.map(lambda *xs: jnp.stack(xs), *members)
     obs = _obs(jax.random.key(4), (pop,))
     states = init_planner_state(CFG, (pop,))
     keys = jax.random.split(jax.random.key(5), pop)
     batched = jax.jit(jax.vmap(partial(plan, cfg=CFG)))
     actions, new_states = batched(population, obs, states, keys)
     for i in range(pop):
-        params_i = jax.tree.map(lambda x: x[i], population)
         state_i = jax.tree.map(lambda x: x[i], states)
-        a_i, s_i = plan(params_i, obs[i], state_i, keys[i], CFG)
+        a_i, s_i = plan(members[i], obs[i], state_i, keys[i], CFG)
         np.testing.assert_allclose(np.asarray(actions[i]), np.asarray(a_i), rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(np.asarray(new_states.mean[i]), np.asarray(s_i.mean), rtol=1e-5, atol=1e-5)
     # Other controllers and observations of the same shapes reuse the compiled function.

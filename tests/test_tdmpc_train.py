@@ -14,6 +14,8 @@ from compact_jax.tdmpc.checkpoint import load_agent
 from compact_jax.tdmpc.config import TDMPCConfig
 from compact_jax.tdmpc.train import LOG_FIELDS, train
 from compact_jax.tdmpc.update import _model_loss, create_train_state, split_pi, update_many
+from experiments.evaluate import evaluate_agent
+from experiments.evaluate import main as evaluate_main
 
 CFG = TDMPCConfig.tiny()
 
@@ -70,7 +72,7 @@ def test_training_resumes_exactly_and_writes_its_outputs(env, tmp_path):
 
     # The same run cut by a time budget after its first round, then resumed.
     cut = train(cfg, tmp_path / "cut", seed=3, env=env, show_progress=False, time_budget=1e-3)
-    assert not cut["complete"] and cut["env_steps"] == env.episode_length
+    assert not cut["complete"] and cut["env_steps"] == cfg.train.num_envs * env.episode_length
     resumed = train(cfg, tmp_path / "cut", seed=3, env=env, show_progress=False, resume=True)
     assert resumed["complete"]
 
@@ -81,7 +83,8 @@ def test_training_resumes_exactly_and_writes_its_outputs(env, tmp_path):
 
     out = tmp_path / "straight"
     rows = (out / "training_log.csv").read_text().splitlines()
-    assert rows[0].split(",") == list(LOG_FIELDS) and len(rows) == 1 + cfg.train.steps // env.episode_length
+    rounds = cfg.train.steps // (cfg.train.num_envs * env.episode_length)
+    assert rows[0].split(",") == list(LOG_FIELDS) and len(rows) == 1 + rounds
     assert (out / "reward_curve.png").stat().st_size > 0
     results = json.loads((out / "results.json").read_text())
     assert results["total_params"] > 0 and results["final_eval_mean"] is not None
@@ -92,10 +95,21 @@ def test_training_resumes_exactly_and_writes_its_outputs(env, tmp_path):
     assert without_wall_time[0] == without_wall_time[1]
 
     # Resuming with other learning settings or another seed is refused.
-    other = cfg.replace(train=dataclasses.replace(cfg.train, lr=1e-3, steps=625))
-    with pytest.raises(ValueError, match="lr: checkpoint 0.0003, now 0.001"):
+    other = cfg.replace(train=dataclasses.replace(cfg.train, lr=2e-3, steps=1000))
+    with pytest.raises(ValueError, match="lr: checkpoint 0.001, now 0.002"):
         train(other, out, seed=3, env=env, show_progress=False, resume=True)
     with pytest.raises(ValueError, match="--seed 3, not 4"):
         train(cfg, out, seed=4, env=env, show_progress=False, resume=True)
     with pytest.raises(FileNotFoundError, match="no training checkpoint"):
         train(cfg, tmp_path / "empty", seed=3, env=env, show_progress=False, resume=True)
+
+    # The trained agent evaluates through the CLI's code path (plan and policy), GIF included.
+    returns, frames, extra = evaluate_agent(env, "plan", 2, 0, True, checkpoint=str(out / "agent"), batch=2,
+                                            show_progress=False)
+    assert returns.shape == (2,) and frames.shape == (env.episode_length + 1, 28, 28, 3)
+    assert extra == {"total_params": results["total_params"], "checkpoint": str(out / "agent")}
+
+
+def test_evaluate_cli_refuses_a_missing_checkpoint(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no TD-MPC agent checkpoint"):
+        evaluate_main(["--controller", "policy", "--checkpoint", str(tmp_path / "none"), "--out", str(tmp_path)])

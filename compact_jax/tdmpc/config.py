@@ -190,8 +190,8 @@ class TDMPCConfig:
     @classmethod
     def tiny(cls) -> "TDMPCConfig":
         """A toy agent for tests: narrow networks, horizon 3 (not scheduled), 2 planner iterations of 16 + 4
-        samples, batch 32 at TD-MPC's state-based learning rate 1e-3; 2 rounds of 2 parallel episodes (the first
-        random), evaluated on 2 episodes, so collection and evaluation share one compiled planner."""
+        samples, batch 32 at TD-MPC's state-based learning rate 1e-3; 2 rounds of 2 parallel planned episodes (no
+        random seed phase), evaluated on 2 episodes, so one compiled planner serves collection and evaluation."""
         return cls(
             model=ModelConfig(num_channels=4, latent_dim=8, mlp_dim=16),
             planner=PlannerConfig(horizon=3, iterations=2, num_samples=16, num_pi_trajs=4, num_elites=4),
@@ -199,7 +199,7 @@ class TDMPCConfig:
                 steps=500,
                 batch_size=32,
                 lr=1e-3,
-                seed_steps=250,
+                seed_steps=0,
                 std_schedule=Schedule(0.5, 0.05, 500),
                 horizon_schedule=Schedule(3, 3, 0),
                 num_envs=2,

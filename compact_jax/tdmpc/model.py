@@ -146,10 +146,6 @@ class TOLD(nn.Module):
         return z, z_next, r, self.pi(z), q1, q2
 
 
-def make_model(cfg: ModelConfig) -> TOLD:
-    return TOLD(cfg)
-
-
 @partial(jax.jit, static_argnums=0)
 def init_params(cfg: ModelConfig, key: jax.Array) -> dict:
     """Fresh TOLD variables ``{"params": {...}}`` for ``cfg`` (TD-MPC's orthogonal initialisation; jitted, as

@@ -20,7 +20,6 @@ states, the buffer, counters, the log), so a resumed run retraces the uninterrup
 from __future__ import annotations
 
 import dataclasses
-import math
 import shutil
 import time
 from functools import partial
@@ -234,8 +233,10 @@ class Trainer:
         if p.env_step < tc.seed_steps:
             return None
         k = updates_per_round(self.cfg, self.length)
-        owed = round(p.env_step * tc.updates_per_step) - int(self.state.num_updates)
-        chunks = max(1, math.ceil(owed / k))
+        # Whole scans of k updates, as many as the steps collected so far pay for (all of them after seeding).
+        chunks = round(p.env_step * tc.updates_per_step) // k - int(self.state.num_updates) // k
+        if chunks < 1:
+            return None
         key = jax.random.fold_in(jax.random.fold_in(self.round_key, p.rounds), 1)
         sums: dict[str, float] = {}
         for c in range(chunks):

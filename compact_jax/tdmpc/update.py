@@ -78,32 +78,36 @@ def create_train_state(cfg: TDMPCConfig, key: jax.Array) -> TrainState:
 def _model_loss(model_part, pi_part, target_params, batch: Batch, key: jax.Array, cfg: TDMPCConfig):
     """Eq. 4 (weighted, clamped) and what the policy update and priorities need."""
     tc, model = cfg.train, TOLD(cfg.model)
+    sg = jax.lax.stop_gradient
     params = merge_pi(model_part, pi_part)
-    horizon, batch_size = batch.actions.shape[:2]
+    horizon = batch.actions.shape[0]
     k_aug, k_pi = jax.random.split(key)
-    aug_keys = jax.random.split(k_aug, horizon + 1)
-    obs = jnp.stack([random_shift(k, o, tc.aug_pad) for k, o in zip(aug_keys, batch.obs)])
+    images = batch.obs.reshape((-1, *batch.obs.shape[2:]))  # every image gets its own shift
+    obs = random_shift(k_aug, images, tc.aug_pad).reshape(batch.obs.shape)
 
-    next_obs = obs[1:]
-    target_z = model.apply(target_params, next_obs, method=TOLD.encode)
-    online_next_z = model.apply(params, next_obs, method=TOLD.encode)
-    next_a = model.apply(params, online_next_z, cfg.planner.min_std, k_pi, method=TOLD.pi)
-    q1_t, q2_t = model.apply(target_params, online_next_z, next_a, method=TOLD.Q)
-    td_target = jax.lax.stop_gradient(batch.rewards + cfg.planner.discount * jnp.minimum(q1_t, q2_t))
-    target_z = jax.lax.stop_gradient(target_z)
+    # Targets (no gradient): target-encoder latents and TD targets from the online encoder and pi.
+    target_z = sg(model.apply(target_params, obs[1:], method=TOLD.encode))
+    next_z = sg(model.apply(params, obs[1:], method=TOLD.encode))
+    next_a = model.apply(params, next_z, cfg.planner.min_std, k_pi, method=TOLD.pi)
+    q1_t, q2_t = model.apply(target_params, next_z, next_a, method=TOLD.Q)
+    td_target = sg(batch.rewards + cfg.planner.discount * jnp.minimum(q1_t, q2_t))
 
-    z = model.apply(params, obs[0], method=TOLD.encode)
-    zs = [jax.lax.stop_gradient(z)]
-    consistency = reward = value = priority = jnp.zeros(batch_size)
-    for i in range(horizon):
-        rho = tc.rho**i
-        q1, q2 = model.apply(params, z, batch.actions[i], method=TOLD.Q)
-        z, r_pred = model.apply(params, z, batch.actions[i], method=TOLD.next)
-        zs.append(jax.lax.stop_gradient(z))
-        consistency += rho * jnp.mean((z - target_z[i]) ** 2, axis=-1)
-        reward += rho * (r_pred - batch.rewards[i]) ** 2
-        value += rho * ((q1 - td_target[i]) ** 2 + (q2 - td_target[i]) ** 2)
-        priority += rho * (jnp.abs(q1 - td_target[i]) + jnp.abs(q2 - td_target[i]))
+    def step(z, inputs):
+        a, z_target, r, td = inputs
+        q1, q2 = model.apply(params, z, a, method=TOLD.Q)
+        z_next, r_pred = model.apply(params, z, a, method=TOLD.next)
+        terms = (
+            jnp.mean((z_next - z_target) ** 2, axis=-1),
+            (r_pred - r) ** 2,
+            (q1 - td) ** 2 + (q2 - td) ** 2,
+            jnp.abs(q1 - td) + jnp.abs(q2 - td),
+        )
+        return z_next, (terms, z_next)
+
+    z0 = model.apply(params, obs[0], method=TOLD.encode)
+    _, (terms, zs) = jax.lax.scan(step, z0, (batch.actions, target_z, batch.rewards, td_target))
+    rho = tc.rho ** jnp.arange(horizon)
+    consistency, reward, value, priority = (jnp.einsum("t,tb->b", rho, x) for x in terms)
 
     total = (
         tc.consistency_coef * jnp.minimum(consistency, _LOSS_CLAMP)
@@ -112,8 +116,8 @@ def _model_loss(model_part, pi_part, target_params, batch: Batch, key: jax.Array
     )
     weighted = jnp.mean(total * batch.weights)
     aux = {
-        "zs": jnp.stack(zs),
-        "priority": jax.lax.stop_gradient(jnp.minimum(priority, _LOSS_CLAMP)),
+        "zs": sg(jnp.concatenate([z0[None], zs])),
+        "priority": sg(jnp.minimum(priority, _LOSS_CLAMP)),
         "consistency_loss": jnp.mean(consistency),
         "reward_loss": jnp.mean(reward),
         "value_loss": jnp.mean(value),
@@ -124,15 +128,14 @@ def _model_loss(model_part, pi_part, target_params, batch: Batch, key: jax.Array
 
 
 def _pi_loss(pi_part, model_part, zs: jax.Array, key: jax.Array, cfg: TDMPCConfig):
-    """Eq. 5: −Σ_i ρ^i mean(min(Q1, Q2)(z_i, π(z_i))) with Q fixed (only ``pi_part`` is differentiated)."""
+    """Eq. 5: −Σ_i ρ^i mean(min(Q1, Q2)(z_i, π(z_i))) over the H + 1 latents ``zs`` (H + 1, B, L), with Q fixed
+    (only ``pi_part`` is differentiated)."""
     model = TOLD(cfg.model)
     params = merge_pi(jax.lax.stop_gradient(model_part), pi_part)
-    loss = 0.0
-    for i, k in enumerate(jax.random.split(key, zs.shape[0])):
-        a = model.apply(params, zs[i], cfg.planner.min_std, k, method=TOLD.pi)
-        q1, q2 = model.apply(params, zs[i], a, method=TOLD.Q)
-        loss += -jnp.mean(jnp.minimum(q1, q2)) * cfg.train.rho**i
-    return loss
+    a = model.apply(params, zs, cfg.planner.min_std, key, method=TOLD.pi)
+    q1, q2 = model.apply(params, zs, a, method=TOLD.Q)
+    rho = cfg.train.rho ** jnp.arange(zs.shape[0])
+    return -jnp.sum(rho * jnp.mean(jnp.minimum(q1, q2), axis=1))
 
 
 def update(state: TrainState, batch: Batch, key: jax.Array, cfg: TDMPCConfig) -> tuple[TrainState, dict, jax.Array]:

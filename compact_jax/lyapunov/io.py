@@ -1,0 +1,124 @@
+"""Orbax checkpoints of trained Lyapunov functions, shipped inside the agent checkpoint they belong to.
+
+V is trained on the latents of one agent's dense encoder, so it lives with that agent:
+``<agent checkpoint>/lyapunov/`` (``lyapunov_path``), e.g. ``compact_jax/assets/tdmpc_pendulum/lyapunov/`` for the
+shipped agent. ``load_agent`` reads only its own ``metadata.json`` and ``params/``, so the extra folder does not
+disturb it; re-saving the agent replaces its folder and, rightly, drops the V trained for the old encoder.
+
+A V checkpoint holds ``metadata.json`` (format, version, the ``LyapunovConfig``, every array's shape, a fingerprint
+of the reference encoder's weights and free ``info``) and ``variables/`` (an Orbax PyTree of ``params`` and
+``constants``). It is written atomically (``compact_jax.tdmpc.checkpoint``'s writer: a hidden temporary folder
+renamed into place). Loading raises ``FileNotFoundError`` for a missing one and ``ValueError`` naming the problem
+for a corrupt one, one of another kind, or one trained for another encoder.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from compact_jax.lyapunov.model import LyapunovConfig, abstract_variables
+from compact_jax.tdmpc.checkpoint import _restore, _shapes, _write_checkpoint
+
+LYAPUNOV_FORMAT = "compact_jax.lyapunov"
+FORMAT_VERSION = 1
+_METADATA = "metadata.json"
+_TREE = "variables"
+
+
+def lyapunov_path(agent_path: str | os.PathLike) -> Path:
+    """Where the Lyapunov function of the agent checkpoint ``agent_path`` is shipped."""
+    return Path(agent_path) / "lyapunov"
+
+
+def encoder_fingerprint(ref_params) -> str:
+    """SHA-256 over the reference encoder's arrays (names, shapes, dtypes and bytes), as hex."""
+    digest = hashlib.sha256()
+    flat = jax.tree_util.tree_flatten_with_path(ref_params["params"]["encoder"])[0]
+    for path, leaf in flat:
+        arr = np.ascontiguousarray(np.asarray(leaf))
+        digest.update(jax.tree_util.keystr(path).encode())
+        digest.update(f"{arr.dtype}{arr.shape}".encode())
+        digest.update(arr.tobytes())
+    return digest.hexdigest()
+
+
+def save_lyapunov(
+    path: str | os.PathLike,
+    cfg: LyapunovConfig,
+    variables: dict,
+    ref_params,
+    info: dict[str, Any] | None = None,
+) -> Path:
+    """Write V (``variables`` of ``LyapunovNet(cfg)``) trained on the encoder of ``ref_params`` to ``path``."""
+    found, expected = _shapes(variables), _shapes(abstract_variables(cfg))
+    if found != expected:
+        raise ValueError(f"variables do not match LyapunovConfig {cfg}: {sorted(set(found) ^ set(expected))[:5]}")
+    metadata = {
+        "format": LYAPUNOV_FORMAT,
+        "version": FORMAT_VERSION,
+        "config": cfg.to_dict(),
+        "encoder_fingerprint": encoder_fingerprint(ref_params),
+        "arrays": found,
+        "info": info or {},
+    }
+    return _write_checkpoint(Path(path), metadata, {_TREE: variables})
+
+
+def read_lyapunov_metadata(path: str | os.PathLike) -> dict[str, Any]:
+    """The metadata of a V checkpoint, validated, without loading arrays."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"no Lyapunov function at {path}; train one with `python -m experiments.train_lyapunov`"
+        )
+    meta_file = path / _METADATA
+    if not path.is_dir() or not meta_file.is_file():
+        raise ValueError(f"{path} is not a Lyapunov checkpoint (a folder with {_METADATA})")
+    try:
+        metadata = json.loads(meta_file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"Lyapunov checkpoint {path} is corrupt: unreadable {_METADATA} ({e})") from e
+    if not isinstance(metadata, dict) or metadata.get("format") != LYAPUNOV_FORMAT:
+        found = metadata.get("format") if isinstance(metadata, dict) else None
+        raise ValueError(f"{path} is not a {LYAPUNOV_FORMAT} checkpoint (format {found!r})")
+    if metadata.get("version") != FORMAT_VERSION:
+        raise ValueError(
+            f"Lyapunov checkpoint {path} has format version {metadata.get('version')!r}; this code reads "
+            f"{FORMAT_VERSION}"
+        )
+    return metadata
+
+
+def load_lyapunov(path: str | os.PathLike, ref_params=None) -> tuple[LyapunovConfig, dict, dict[str, Any]]:
+    """``(cfg, variables, metadata)`` of the V checkpoint at ``path``.
+
+    ``ref_params``: the reference agent the caller scores with; a V trained on another encoder raises
+    ``ValueError``.
+    """
+    path = Path(path)
+    metadata = read_lyapunov_metadata(path)
+    try:
+        cfg = LyapunovConfig.from_dict(metadata["config"])
+    except (KeyError, ValueError, TypeError) as e:
+        raise ValueError(f"Lyapunov checkpoint {path} is corrupt: bad config in {_METADATA} ({e})") from e
+    if ref_params is not None:
+        latent_dim = jax.eval_shape(lambda p: p, ref_params)["params"]["encoder"]["Dense_0"]["bias"].shape[0]
+        if latent_dim != cfg.latent_dim:
+            raise ValueError(
+                f"Lyapunov function {path} takes latents of size {cfg.latent_dim}, the agent's are {latent_dim}"
+            )
+        if metadata.get("encoder_fingerprint") != encoder_fingerprint(ref_params):
+            raise ValueError(
+                f"Lyapunov function {path} was trained on another agent's encoder; retrain it with "
+                "`python -m experiments.train_lyapunov --checkpoint <agent>`"
+            )
+    variables = _restore(path / _TREE, _shapes(abstract_variables(cfg)), path, check_finite=True)
+    return cfg, jax.tree.map(jnp.asarray, variables), metadata

@@ -1,0 +1,136 @@
+"""COM-PACT's Fig. 2: the Lyapunov function along closed-loop episodes of the trained vs an untrained agent.
+
+    python -m experiments.lyapunov_report --out runs/lyapunov_report [--checkpoint AGENT] [--controller plan]
+
+No training: uses the agent checkpoint and the V shipped beside it (``<checkpoint>/lyapunov``, made by
+``python -m experiments.train_lyapunov``). Both agents — the trained one and a freshly initialised one of the same
+architecture — run the same ``--episodes`` fixed starts; every observation is scored by V on the latents of the
+trained (dense reference) encoder (``compact_jax.lyapunov.closed_loop``).
+
+Writes ``OUT/lyapunov_trained_vs_untrained.png`` (mean V(t) with its min–max band, and the hinge angle as the
+physical truth) and ``OUT/results.json`` = ``{"trained": {...}, "untrained": {...}}`` with the aggregate and
+per-episode stability metrics (``compact_jax.lyapunov.metrics``). Exits with status 1 unless the trained agent is
+stable in every episode with no violation and the untrained one is not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from compact_jax.envs import PendulumSwingup
+from compact_jax.io import atomic_savefig, atomic_write_json, ensure_out_dir
+from compact_jax.lyapunov.closed_loop import MODES, population_closed_loop_v
+from compact_jax.lyapunov.io import load_lyapunov, lyapunov_path
+from compact_jax.lyapunov.metrics import StabilityCriteria, stability_metrics, to_python
+from compact_jax.tdmpc.checkpoint import default_checkpoint_path, load_agent
+from compact_jax.tdmpc.model import init_params
+
+AGENTS = ("trained", "untrained")
+_COLOURS = {"trained": "tab:green", "untrained": "tab:red"}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.lyapunov_report", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, help="output folder for the figure and results.json")
+    p.add_argument("--checkpoint", default=str(default_checkpoint_path()),
+                   help="trained agent checkpoint (default: the shipped agent)")
+    p.add_argument("--lyapunov", default=None, help="V checkpoint (default: <checkpoint>/lyapunov)")
+    p.add_argument("--episodes", type=int, default=5, help="episodes per agent, from fixed starts (default 5)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="PRNG seed of the starts (episode k starts from split(PRNGKey(seed), episodes)[k])")
+    p.add_argument("--untrained-seed", type=int, default=1, help="PRNG seed of the untrained agent's initialisation")
+    p.add_argument("--controller", choices=MODES, default="policy",
+                   help="how both agents act: the policy alone (default, what the search judges) or the MPPI planner")
+    return p
+
+
+def _plot(path: Path, traces: dict, criteria: StabilityCriteria, controller: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_v, ax_a) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
+    for name in AGENTS:
+        v, angle = traces[name]["v"], np.degrees(np.abs(traces[name]["angle"]))
+        steps = np.arange(v.shape[1])
+        colour = _COLOURS[name]
+        ax_v.plot(steps, v.mean(0), color=colour, lw=2.5, label=f"{name} (mean)")
+        ax_v.fill_between(steps, v.min(0), v.max(0), color=colour, alpha=0.25, label=f"{name} (min–max)")
+        ax_a.plot(steps, angle.mean(0), color=colour, lw=2.0, label=name)
+        ax_a.fill_between(steps, angle.min(0), angle.max(0), color=colour, alpha=0.2)
+    ax_v.set(ylabel="V(z)", title=f"Lyapunov function over {traces['trained']['v'].shape[0]} episodes ({controller})")
+    ax_v.legend()
+    ax_a.axhline(8.0, color="k", ls="--", lw=0.8, label="8° (reward zone)")
+    ax_a.set(xlabel="agent step", ylabel="|angle| (deg)", ylim=(0, 185))
+    ax_a.legend()
+    fig.tight_layout()
+    atomic_savefig(fig, path)
+    plt.close(fig)
+
+
+def _fmt(x, spec: str) -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = build_parser().parse_args(argv)
+    if args.episodes < 1:
+        raise SystemExit(f"error: --episodes must be >= 1, got {args.episodes}")
+    out = ensure_out_dir(args.out)
+    try:
+        cfg, trained = load_agent(args.checkpoint)
+        lyap_cfg, v_variables, _ = load_lyapunov(
+            args.lyapunov if args.lyapunov is not None else lyapunov_path(args.checkpoint), ref_params=trained)
+    except FileNotFoundError as e:
+        raise SystemExit(f"error: {e}") from e
+    untrained = init_params(cfg.model, jax.random.PRNGKey(args.untrained_seed))
+    env = PendulumSwingup()
+    criteria = StabilityCriteria.default()
+    keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
+
+    population = jax.tree.map(lambda a, b: np.stack([a, b]), trained, untrained)
+    print(f"running {args.episodes} episodes of each agent ({args.controller}) ...", flush=True)
+    trace = population_closed_loop_v(trained, population, v_variables, keys, env=env, cfg=cfg, lyap_cfg=lyap_cfg,
+                                     mode=args.controller)
+    trace = jax.tree.map(np.asarray, trace)
+    metrics = stability_metrics(trace.v, trace.angle, trace.reward, criteria=criteria)
+    settings = {"checkpoint": str(args.checkpoint), "controller": args.controller, "episodes": args.episodes,
+                "seed": args.seed, "criteria": criteria.to_dict()}
+    traces, result = {}, {}
+    for i, name in enumerate(AGENTS):
+        traces[name] = {"v": trace.v[i], "angle": trace.angle[i]}
+        per_episode = {k: v[i] for k, v in metrics["per_episode"].items()}
+        result[name] = {
+            **to_python({k: v[i] for k, v in metrics["aggregate"].items()}),
+            "per_episode": to_python(per_episode),
+            "v": to_python(trace.v[i]),
+            "angle_deg": to_python(np.degrees(trace.angle[i])),
+            "settings": {**settings, **({"untrained_seed": args.untrained_seed} if name == "untrained" else {})},
+        }
+    atomic_write_json(out / "results.json", result)
+    _plot(out / "lyapunov_trained_vs_untrained.png", traces, criteria, args.controller)
+
+    print(f"{'agent':<10} {'stable':>7} {'violations':>10} {'sum_incr':>9} {'settle':>7} {'final_v':>9} "
+          f"{'angle settled':>13} {'return':>7}")
+    for name in AGENTS:
+        r = result[name]
+        print(f"{name:<10} {r['stable_fraction']:>7.2f} {r['violations']:>10} {_fmt(r['sum_increase'], '.3f'):>9} "
+              f"{_fmt(r['settle_step_mean'], '.1f'):>7} {_fmt(r['final_v_max'], '.2e'):>9} "
+              f"{r['angle_settled_fraction']:>13.2f} {r['return_mean']:>7.1f}")
+    ok = result["trained"]["all_stable"] and result["trained"]["violations"] == 0 and not result["untrained"]["all_stable"]
+    print(f"wrote {out / 'results.json'} and {out / 'lyapunov_trained_vs_untrained.png'}")
+    print("expectation (trained stable with 0 violations, untrained not):", "met" if ok else "NOT met")
+    if not ok:
+        raise SystemExit(1)
+    return result
+
+
+if __name__ == "__main__":
+    sys.exit(main() and 0)

@@ -1,0 +1,72 @@
+"""The evaluation contract: V traces of closed-loop episodes scored through the dense reference encoder, real MJX."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from compact_jax.envs import PendulumSwingup
+from compact_jax.lyapunov.closed_loop import closed_loop_v, encode, make_controller, population_closed_loop_v
+from compact_jax.lyapunov.data import equilibrium_latents
+from compact_jax.lyapunov.metrics import stability_metrics
+from compact_jax.lyapunov.model import LyapunovConfig, init_lyapunov, lyapunov_value
+from compact_jax.tdmpc.config import TDMPCConfig
+from compact_jax.tdmpc.model import init_params
+from compact_jax.tdmpc.planner import policy_action
+
+CFG = TDMPCConfig.tiny()
+LYAP = LyapunovConfig.for_latent(CFG.model.latent_dim, hidden=(16,), features=8)
+LENGTH = 6
+
+
+@pytest.fixture(scope="module")
+def setup():
+    env = PendulumSwingup()
+    ref = init_params(CFG.model, jax.random.key(0))
+    z_star, _ = equilibrium_latents(env, ref, CFG.model)
+    v_variables = init_lyapunov(LYAP, jax.random.key(1), z_star)
+    keys = jax.random.split(jax.random.key(2), 3)
+    return env, ref, v_variables, keys
+
+
+def test_population_traces_match_single_controllers_and_use_the_reference_encoder(setup):
+    env, ref, v_variables, keys = setup
+    others = [init_params(CFG.model, jax.random.key(10 + i)) for i in range(2)]
+    population = jax.tree.map(lambda *x: jnp.stack(x), ref, *others)
+    kw = dict(env=env, cfg=CFG, lyap_cfg=LYAP, length=LENGTH)
+    pop = population_closed_loop_v(ref, population, v_variables, keys, **kw)
+    assert pop.v.shape == (3, 3, LENGTH + 1) and pop.angle.shape == (3, 3, LENGTH + 1)
+    assert pop.reward.shape == (3, 3, LENGTH)
+    single = closed_loop_v(ref, others[0], v_variables, keys, **kw)
+    np.testing.assert_allclose(np.asarray(pop.v[1]), np.asarray(single.v), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(pop.angle[1]), np.asarray(single.angle), rtol=1e-6, atol=1e-6)
+    # Step 0 is the reset state of each key, the same for every controller, scored by the *reference* encoder.
+    starts = jax.vmap(lambda k: env.reset(jax.random.split(k)[0]))(keys)
+    v0 = lyapunov_value(LYAP, v_variables, encode(CFG.model, ref, starts.obs))
+    for p in range(3):
+        np.testing.assert_allclose(np.asarray(pop.v[p, :, 0]), np.asarray(v0), rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(pop.angle[p, :, 0]), np.asarray(starts.info["angle"]), atol=1e-6)
+    # Different controllers act differently, so their later states differ.
+    assert not np.allclose(np.asarray(pop.angle[0, :, -1]), np.asarray(pop.angle[2, :, -1]))
+    # Metrics batch over the population axis.
+    agg = stability_metrics(pop.v, pop.angle, pop.reward)["aggregate"]
+    assert agg["violations"].shape == (3,) and agg["all_stable"].shape == (3,)
+
+
+def test_policy_mode_follows_the_policy_and_plan_mode_runs(setup):
+    env, ref, v_variables, keys = setup
+    act, carry = make_controller(ref, CFG, "policy")
+    state = env.reset(jax.random.key(5))
+    action, _ = act(carry, state, jax.random.key(6))
+    np.testing.assert_allclose(np.asarray(action), np.asarray(policy_action(ref, state.obs, CFG)))
+    planned = closed_loop_v(ref, ref, v_variables, keys[:1], env=env, cfg=CFG, lyap_cfg=LYAP, mode="plan", length=2)
+    assert planned.v.shape == (1, 3) and bool(jnp.all(jnp.isfinite(planned.v)))
+    with pytest.raises(ValueError, match="unknown controller mode"):
+        make_controller(ref, CFG, "random")
+
+
+def test_equilibrium_latent_has_zero_v(setup):
+    env, ref, v_variables, _ = setup
+    z_up, z_down = equilibrium_latents(env, ref, CFG.model)
+    assert float(lyapunov_value(LYAP, v_variables, z_up)) == 0.0
+    assert float(lyapunov_value(LYAP, v_variables, z_down)) > 0.0
