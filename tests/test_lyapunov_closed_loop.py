@@ -29,17 +29,20 @@ def setup():
     return env, ref, v_variables, keys
 
 
-def test_population_traces_match_single_controllers_and_use_the_reference_encoder(setup):
+def test_population_traces_are_per_controller_and_use_the_reference_encoder(setup):
     env, ref, v_variables, keys = setup
     others = [init_params(CFG.model, jax.random.key(10 + i)) for i in range(2)]
-    population = jax.tree.map(lambda *x: jnp.stack(x), ref, *others)
     kw = dict(env=env, cfg=CFG, lyap_cfg=LYAP, length=LENGTH)
+    population = jax.tree.map(lambda *x: jnp.stack(x), ref, *others)
     pop = population_closed_loop_v(ref, population, v_variables, keys, **kw)
     assert pop.v.shape == (3, 3, LENGTH + 1) and pop.angle.shape == (3, 3, LENGTH + 1)
     assert pop.reward.shape == (3, 3, LENGTH)
-    single = closed_loop_v(ref, others[0], v_variables, keys, **kw)
-    np.testing.assert_allclose(np.asarray(pop.v[1]), np.asarray(single.v), rtol=1e-5, atol=1e-7)
-    np.testing.assert_allclose(np.asarray(pop.angle[1]), np.asarray(single.angle), rtol=1e-6, atol=1e-6)
+    # Each controller's traces depend on it alone: reordering the population reorders the traces.
+    swapped = jax.tree.map(lambda *x: jnp.stack(x), others[1], ref, others[0])
+    again = population_closed_loop_v(ref, swapped, v_variables, keys, **kw)
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        np.testing.assert_allclose(np.asarray(again.v[j]), np.asarray(pop.v[i]), rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(again.angle[j]), np.asarray(pop.angle[i]), atol=1e-6)
     # Step 0 is the reset state of each key, the same for every controller, scored by the *reference* encoder.
     starts = jax.vmap(lambda k: env.reset(jax.random.split(k)[0]))(keys)
     v0 = lyapunov_value(LYAP, v_variables, encode(CFG.model, ref, starts.obs))
@@ -51,6 +54,7 @@ def test_population_traces_match_single_controllers_and_use_the_reference_encode
     # Metrics batch over the population axis.
     agg = stability_metrics(pop.v, pop.angle, pop.reward)["aggregate"]
     assert agg["violations"].shape == (3,) and agg["all_stable"].shape == (3,)
+    assert population_closed_loop_v._cache_size() == 1
 
 
 def test_policy_mode_follows_the_policy_and_plan_mode_runs(setup):

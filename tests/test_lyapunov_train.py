@@ -13,7 +13,7 @@ from compact_jax.lyapunov.train import LyapunovData, LyapunovTrainConfig, cost_t
 A = np.array([[0.9, 0.6], [0.0, 0.85]], np.float32)
 T = 60
 CFG = LyapunovConfig.for_latent(2, hidden=(32, 32), features=16)
-CRIT = StabilityCriteria()
+CRIT = StabilityCriteria(tol=0.01)  # stricter than the default: a linear system's V has no pixel noise
 
 
 def _trajectories(seed: int, n: int) -> np.ndarray:
@@ -40,7 +40,8 @@ def _data(z: np.ndarray) -> LyapunovData:
 @pytest.fixture(scope="module")
 def trained():
     assert max(abs(np.linalg.eigvals(A))) < 1 < np.linalg.norm(A, 2)
-    tcfg = LyapunovTrainConfig(steps=1500, batch_episodes=32, chunk=250)
+    # No input noise: that smoothness prior is for pixel latents; these states are exact.
+    tcfg = LyapunovTrainConfig(steps=1500, batch_episodes=32, chunk=250, input_noise=0.0)
     data = _data(_trajectories(0, 128))
     return (*fit_lyapunov(data, jnp.zeros(2), jax.random.key(0), CFG, tcfg, CRIT, progress=False), data)
 

@@ -93,3 +93,11 @@ def test_corrupt_checkpoints_are_refused(saved, tmp_path):
     not_agent.mkdir()
     with pytest.raises(ValueError, match="not a TD-MPC checkpoint"):
         load_agent(not_agent)
+
+
+def test_relative_paths_work(saved, tmp_path, monkeypatch):
+    path, params = saved
+    monkeypatch.chdir(path.parent)
+    _, loaded = load_agent(path.name)
+    np.testing.assert_array_equal(np.asarray(loaded["params"]["q1"]["Dense_0"]["kernel"]),
+                                  np.asarray(params["params"]["q1"]["Dense_0"]["kernel"]))

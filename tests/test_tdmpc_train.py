@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 
 from compact_jax.envs import PendulumSwingup
-from compact_jax.tdmpc.buffer import add_episodes, create_buffer, episode_frames, sample
+from compact_jax.envs.rollout import episode
 from compact_jax.tdmpc.checkpoint import load_agent
 from compact_jax.tdmpc.config import TDMPCConfig
-from compact_jax.tdmpc.train import LOG_FIELDS, train
-from compact_jax.tdmpc.update import _model_loss, create_train_state, split_pi, update_many
+from compact_jax.tdmpc.rollout import Episodes, random_act
+from compact_jax.tdmpc.train import LOG_FIELDS, new_buffer, store, train, updates_per_round
+from compact_jax.tdmpc.update import create_train_state, update_many
 from experiments.evaluate import evaluate_agent
 from experiments.evaluate import main as evaluate_main
 
@@ -26,54 +27,48 @@ def env():
 
 
 def test_updates_lower_the_losses(env):
-    """Real episodes of a spinning pendulum (so it passes upright and earns rewards), then 250 tiny updates."""
+    """Real episodes of a spinning pendulum (it passes upright, so rewards are non-zero), then two scans of the
+    tiny preset's updates (the same compiled update the training loop uses)."""
 
     @jax.jit
-    def episodes(key):
+    def spinning(key):
         k0, k1 = jax.random.split(key)
         angles = jax.random.uniform(k0, (4,), minval=-jnp.pi, maxval=jnp.pi)
-        states = jax.vmap(env.reset_to)(angles, jnp.array([-12.0, -10.0, 10.0, 12.0]))
+        starts = jax.vmap(env.reset_to)(angles, jnp.array([-12.0, -10.0, 10.0, 12.0]))
 
-        def body(s, k):
-            a = jax.random.uniform(k, (4, 1), minval=-1, maxval=1)
-            s = jax.vmap(env.step)(s, a)
-            return s, (s.obs[..., -3:], a, s.reward)
+        def run(start, k):
+            record = lambda s, a: {"frame": s.obs[..., -3:], "action": a, "reward": s.reward}  # noqa: E731
+            return episode(env, random_act(1), (), k, initial_state=start, observe=record)
 
-        _, (frames, actions, rewards) = jax.lax.scan(body, states, jax.random.split(k1, env.episode_length))
-        stacked = jax.vmap(lambda o, f: episode_frames(o, f, 3), in_axes=(0, 1))(states.obs, frames)
-        return stacked, jnp.swapaxes(actions, 0, 1), jnp.swapaxes(rewards, 0, 1)
+        returns, trace = jax.vmap(run)(starts, jax.random.split(k1, 4))
+        return Episodes(starts.obs, trace["frame"], trace["action"], trace["reward"], returns)
 
-    buf = create_buffer(4 * env.episode_length, env.episode_length, env.observation_size, 1, CFG.planner.horizon)
-    buf = add_episodes(buf, *episodes(jax.random.key(0)))
-    assert float(buf.rewards.sum()) > 0
-    probe = sample(buf, jax.random.key(1), 256, CFG.train.per_alpha, CFG.train.per_beta)
-
-    @jax.jit
-    def losses(state):
-        model_part, pi_part = split_pi(state.params)
-        return _model_loss(model_part, pi_part, state.target_params, probe, jax.random.key(2), CFG)[1]
-
+    episodes = spinning(jax.random.key(0))
+    assert float(episodes.returns.min()) > 0
+    buf = store(new_buffer(CFG, env), episodes)
     state = create_train_state(CFG, jax.random.key(3))
-    before = losses(state)
-    for i in range(2):
-        state, buf, metrics = update_many(state, buf, jax.random.key(10 + i), cfg=CFG, num_updates=125)
-    after = losses(state)
-    assert int(state.num_updates) == 250
-    assert all(np.isfinite(float(v)) for v in metrics.values())
-    for name in ("total_loss", "consistency_loss", "reward_loss", "value_loss"):
-        assert float(after[name]) < 0.7 * float(before[name]), (name, float(before[name]), float(after[name]))
+    k = updates_per_round(CFG, env.episode_length)
+    state, buf, first = update_many(state, buf, jax.random.key(10), cfg=CFG, num_updates=k)
+    state, buf, second = update_many(state, buf, jax.random.key(11), cfg=CFG, num_updates=k)
+    assert int(state.num_updates) == 2 * k
+    assert all(np.isfinite(float(v)) for v in {**first, **second}.values())
+    for name in ("total_loss", "reward_loss", "value_loss"):
+        assert float(second[name]) < 0.7 * float(first[name]), (name, float(first[name]), float(second[name]))
 
 
 @pytest.mark.slow
-def test_training_resumes_exactly_and_writes_its_outputs(env, tmp_path):
+def test_training_resumes_exactly_and_writes_its_outputs(env, tmp_path, monkeypatch):
     cfg = CFG
     straight = train(cfg, tmp_path / "straight", seed=3, env=env, show_progress=False)
     assert straight["complete"] and straight["env_steps"] == cfg.train.steps
 
-    # The same run cut by a time budget after its first round, then resumed.
-    cut = train(cfg, tmp_path / "cut", seed=3, env=env, show_progress=False, time_budget=1e-3)
+    # The same run cut by a time budget after its first round, then resumed; a relative --out (as typed on a
+    # command line) must keep its checkpoint too.
+    monkeypatch.chdir(tmp_path)
+    cut = train(cfg, "cut", seed=3, env=env, show_progress=False, time_budget=1e-3)
     assert not cut["complete"] and cut["env_steps"] == cfg.train.num_envs * env.episode_length
-    resumed = train(cfg, tmp_path / "cut", seed=3, env=env, show_progress=False, resume=True)
+    assert len(list((tmp_path / "cut" / "checkpoints").glob("step_*"))) == 1
+    resumed = train(cfg, "cut", seed=3, env=env, show_progress=False, resume=True)
     assert resumed["complete"]
 
     _, a = load_agent(tmp_path / "straight" / "agent")

@@ -29,9 +29,9 @@ DATA_CONTROLLERS = ("policy", "plan", "scripted")
 def equilibrium_latents(env: PendulumSwingup, ref_params, model_cfg: ModelConfig) -> tuple[jax.Array, jax.Array]:
     """``(z*, z_down)``: reference latents of the pendulum at rest upright (the equilibrium) and hanging down (the
     unit of V), each from three identical frames."""
-    z_up = encode(model_cfg, ref_params, env.render_state(0.0))
-    z_down = encode(model_cfg, ref_params, env.render_state(math.pi))
-    return z_up, z_down
+    obs = jax.jit(jax.vmap(lambda angle: env.reset_to(angle, jnp.zeros(())).obs))(jnp.array([0.0, math.pi]))
+    z = encode(model_cfg, ref_params, obs)
+    return z[0], z[1]
 
 
 def training_starts(key: jax.Array, num_episodes: int, perturb_steps: int = 3) -> tuple[jax.Array, jax.Array]:

@@ -35,9 +35,14 @@ import numpy as np
 
 @dataclasses.dataclass(frozen=True)
 class StabilityCriteria:
-    """Tolerances of the stability metrics (all relative to ``V_ref = max(V_0, v0_floor)``)."""
+    """Tolerances of the stability metrics (all relative to ``V_ref = max(V_0, v0_floor)``).
 
-    tol: float = 0.01
+    ``tol`` = 5 % sits above the noise floor of a V learned from 28×28 pixels (≈ 6° per pixel at the bob): on
+    held-out episodes of a converging controller the largest rise of such a V was 1.7 % of V_0 in the median
+    episode and 3 % at the 90th percentile, while a non-monotone approach or an oscillation rises by tens of %.
+    """
+
+    tol: float = 0.05
     settle_frac: float = 0.01
     final_frac: float = 0.01
     v0_floor: float = 0.05

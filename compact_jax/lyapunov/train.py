@@ -56,7 +56,7 @@ class LyapunovTrainConfig:
     grad_clip_norm: float = 1.0
     alpha: float = 0.0
     margin: float = 0.0
-    input_noise: float = 0.0
+    input_noise: float = 1.0
     decrease_weight: float = 10.0
     fit_weight: float = 1.0
     lower_weight: float = 1.0

@@ -216,11 +216,15 @@ def _config(metadata: dict[str, Any], path: Path) -> TDMPCConfig:
 def _restore(tree_dir: Path, expected: dict[str, list[int]], path: Path, check_finite: bool):
     """Restore the Orbax PyTree at ``tree_dir`` as numpy arrays after checking its layout against ``expected``
     (and, with ``check_finite``, that no float is NaN or infinite)."""
+    tree_dir = tree_dir.absolute()  # Orbax reads no metadata through a relative path
     checkpointer = ocp.PyTreeCheckpointer()
     try:
-        tree_meta = checkpointer.metadata(tree_dir).item_metadata.tree
+        item = checkpointer.metadata(tree_dir).item_metadata
     except Exception as e:  # orbax/tensorstore raise many kinds of errors for damaged files
         raise ValueError(f"checkpoint {path} is corrupt: cannot read {tree_dir.name}/ ({type(e).__name__}: {e})") from e
+    if item is None:
+        raise ValueError(f"checkpoint {path} is corrupt: {tree_dir.name}/ holds no Orbax PyTree")
+    tree_meta = item.tree
     found = {
         "/".join(_key(k) for k in p): list(m.shape)
         for p, m in jax.tree_util.tree_flatten_with_path(tree_meta)[0]

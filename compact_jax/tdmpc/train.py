@@ -290,8 +290,9 @@ class Trainer:
         stored = min(int(self.buffer.num_added), self.buffer.capacity)
         state = {"train": self.state, "buffer": _trimmed(self.buffer, stored)}
         path = save_training(self.ckpt_dir / f"step_{p.env_step:08d}", self.cfg, state, dataclasses.asdict(p))
+        # Compare resolved paths: ``save_training`` may return an absolute path for a relative ``--out``.
         for old in self.ckpt_dir.glob("step_*"):
-            if old != path and old.is_dir():
+            if old.resolve() != Path(path).resolve() and old.is_dir():
                 shutil.rmtree(old)
         return path
 
