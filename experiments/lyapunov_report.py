@@ -9,7 +9,8 @@ trained (dense reference) encoder (``compact_jax.lyapunov.closed_loop``).
 
 Writes ``OUT/lyapunov_trained_vs_untrained.png`` (mean V(t) with its min–max band, and the hinge angle as the
 physical truth) and ``OUT/results.json`` = ``{"trained": {...}, "untrained": {...}}`` with the aggregate and
-per-episode stability metrics (``compact_jax.lyapunov.metrics``). Exits with status 1 unless the trained agent is
+per-episode stability metrics (``compact_jax.lyapunov.metrics``) and the local certificate of each agent's latent
+closed loop (``compact_jax.lyapunov.certificate``: spectral radius at z*, sampled ball where V decreases). Exits with status 1 unless the trained agent is
 stable in every episode with no violation and the untrained one is not.
 """
 
@@ -20,10 +21,12 @@ import sys
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from compact_jax.envs import PendulumSwingup
 from compact_jax.io import atomic_savefig, atomic_write_json, ensure_out_dir
+from compact_jax.lyapunov.certificate import local_certificate
 from compact_jax.lyapunov.closed_loop import MODES, population_closed_loop_v
 from compact_jax.lyapunov.io import load_lyapunov, lyapunov_path
 from compact_jax.lyapunov.metrics import StabilityCriteria, stability_metrics, to_python
@@ -31,6 +34,7 @@ from compact_jax.tdmpc.checkpoint import default_checkpoint_path, load_agent
 from compact_jax.tdmpc.model import init_params
 
 AGENTS = ("trained", "untrained")
+CERTIFICATE_RADII = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
 _COLOURS = {"trained": "tab:green", "untrained": "tab:red"}
 
 
@@ -101,6 +105,9 @@ def main(argv: list[str] | None = None) -> dict:
                                      mode=args.controller)
     trace = jax.tree.map(np.asarray, trace)
     metrics = stability_metrics(trace.v, trace.angle, trace.reward, criteria=criteria)
+    certify = jax.vmap(lambda p: local_certificate(p, v_variables, jax.random.PRNGKey(args.seed),
+                                                   jnp.asarray(CERTIFICATE_RADII), cfg=cfg, lyap_cfg=lyap_cfg))
+    certificates = jax.tree.map(np.asarray, certify(population))
     settings = {"checkpoint": str(args.checkpoint), "controller": args.controller, "episodes": args.episodes,
                 "seed": args.seed, "criteria": criteria.to_dict()}
     traces, result = {}, {}
@@ -112,18 +119,21 @@ def main(argv: list[str] | None = None) -> dict:
             "per_episode": to_python(per_episode),
             "v": to_python(trace.v[i]),
             "angle_deg": to_python(np.degrees(trace.angle[i])),
+            "certificate": {**to_python({k: v[i] for k, v in certificates.items()}),
+                            "radii": list(CERTIFICATE_RADII)},
             "settings": {**settings, **({"untrained_seed": args.untrained_seed} if name == "untrained" else {})},
         }
     atomic_write_json(out / "results.json", result)
     _plot(out / "lyapunov_trained_vs_untrained.png", traces, criteria, args.controller)
 
     print(f"{'agent':<10} {'stable':>7} {'violations':>10} {'sum_incr':>9} {'settle':>7} {'final_v':>9} "
-          f"{'angle settled':>13} {'return':>7}")
+          f"{'angle settled':>13} {'return':>7} {'rho(J)':>7} {'ball':>5}")
     for name in AGENTS:
         r = result[name]
         print(f"{name:<10} {r['stable_fraction']:>7.2f} {r['violations']:>10} {_fmt(r['sum_increase'], '.3f'):>9} "
               f"{_fmt(r['settle_step_mean'], '.1f'):>7} {_fmt(r['final_v_max'], '.2e'):>9} "
-              f"{r['angle_settled_fraction']:>13.2f} {r['return_mean']:>7.1f}")
+              f"{r['angle_settled_fraction']:>13.2f} {r['return_mean']:>7.1f} "
+              f"{r['certificate']['spectral_radius']:>7.3f} {r['certificate']['decrease_radius']:>5.2f}")
     ok = result["trained"]["all_stable"] and result["trained"]["violations"] == 0 and not result["untrained"]["all_stable"]
     print(f"wrote {out / 'results.json'} and {out / 'lyapunov_trained_vs_untrained.png'}")
     print("expectation (trained stable with 0 violations, untrained not):", "met" if ok else "NOT met")

@@ -35,6 +35,7 @@ def test_population_traces_are_per_controller_and_use_the_reference_encoder(setu
     kw = dict(env=env, cfg=CFG, lyap_cfg=LYAP, length=LENGTH)
     population = jax.tree.map(lambda *x: jnp.stack(x), ref, *others)
     pop = population_closed_loop_v(ref, population, v_variables, keys, **kw)
+    compiled = population_closed_loop_v._cache_size()  # other tests may have compiled other shapes before
     assert pop.v.shape == (3, 3, LENGTH + 1) and pop.angle.shape == (3, 3, LENGTH + 1)
     assert pop.reward.shape == (3, 3, LENGTH)
     # Each controller's traces depend on it alone: reordering the population reorders the traces.
@@ -54,7 +55,8 @@ def test_population_traces_are_per_controller_and_use_the_reference_encoder(setu
     # Metrics batch over the population axis.
     agg = stability_metrics(pop.v, pop.angle, pop.reward)["aggregate"]
     assert agg["violations"].shape == (3,) and agg["all_stable"].shape == (3,)
-    assert population_closed_loop_v._cache_size() == 1
+    # A second population of the same shape (the swapped one) reused the compiled rollout.
+    assert population_closed_loop_v._cache_size() == compiled
 
 
 def test_policy_mode_follows_the_policy_and_plan_mode_runs(setup):
