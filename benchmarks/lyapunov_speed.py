@@ -45,7 +45,8 @@ def _timed(fn, repeats: int) -> tuple[float, list[float]]:
 
 def closed_loop_speed(env, cfg, population: int, episodes: int, mode: str, repeats: int) -> dict:
     ref = init_params(cfg.model, jax.random.key(0))
-    pop = jax.vmap(lambda k: init_params(cfg.model, k))(jax.random.split(jax.random.key(1), population))
+    # Distinct weights per controller; a vmapped init_params (batched QR of the orthogonal init) can stall on CPU.
+    pop = jax.tree.map(lambda x: x[None] * (1.0 + 0.01 * jnp.arange(population).reshape(-1, *[1] * x.ndim)), ref)
     lyap_cfg = LyapunovConfig.for_latent(cfg.model.latent_dim)
     v_variables = init_lyapunov(lyap_cfg, jax.random.key(2), jnp.zeros(cfg.model.latent_dim))
 

@@ -10,8 +10,9 @@ trained (dense reference) encoder (``compact_jax.lyapunov.closed_loop``).
 Writes ``OUT/lyapunov_trained_vs_untrained.png`` (mean V(t) with its min–max band, and the hinge angle as the
 physical truth) and ``OUT/results.json`` = ``{"trained": {...}, "untrained": {...}}`` with the aggregate and
 per-episode stability metrics (``compact_jax.lyapunov.metrics``) and the local certificate of each agent's latent
-closed loop (``compact_jax.lyapunov.certificate``: spectral radius at z*, sampled ball where V decreases). Exits with status 1 unless the trained agent is
-stable in every episode with no violation and the untrained one is not.
+closed loop (``compact_jax.lyapunov.certificate``: spectral radius at z*, sampled ball where V decreases).
+Exits with status 1 unless the trained agent is stable in every episode with no violation and the untrained one
+is not.
 """
 
 from __future__ import annotations
@@ -134,7 +135,8 @@ def main(argv: list[str] | None = None) -> dict:
               f"{_fmt(r['settle_step_mean'], '.1f'):>7} {_fmt(r['final_v_max'], '.2e'):>9} "
               f"{r['angle_settled_fraction']:>13.2f} {r['return_mean']:>7.1f} "
               f"{r['certificate']['spectral_radius']:>7.3f} {r['certificate']['decrease_radius']:>5.2f}")
-    ok = result["trained"]["all_stable"] and result["trained"]["violations"] == 0 and not result["untrained"]["all_stable"]
+    trained_ok = result["trained"]["all_stable"] and result["trained"]["violations"] == 0
+    ok = trained_ok and not result["untrained"]["all_stable"]
     print(f"wrote {out / 'results.json'} and {out / 'lyapunov_trained_vs_untrained.png'}")
     print("expectation (trained stable with 0 violations, untrained not):", "met" if ok else "NOT met")
     if not ok:

@@ -19,6 +19,11 @@ LYAP = LyapunovConfig.for_latent(CFG.model.latent_dim, hidden=(16,), features=8)
 LENGTH = 6
 
 
+def _constant_policy(ctrl_params, obs):
+    del obs
+    return ctrl_params
+
+
 @pytest.fixture(scope="module")
 def setup():
     env = PendulumSwingup()
@@ -69,6 +74,11 @@ def test_policy_mode_follows_the_policy_and_plan_mode_runs(setup):
     assert planned.v.shape == (1, 3) and bool(jnp.all(jnp.isfinite(planned.v)))
     with pytest.raises(ValueError, match="unknown controller mode"):
         make_controller(ref, CFG, "random")
+    # A custom policy (e.g. masked, over shared weights) replaces TD-MPC's in policy mode only.
+    act, _ = make_controller(jnp.full((1,), 0.25), CFG, "policy", policy_fn=_constant_policy)
+    np.testing.assert_allclose(np.asarray(act((), state, jax.random.key(0))[0]), [0.25])
+    with pytest.raises(ValueError, match="mode 'policy' only"):
+        make_controller(ref, CFG, "plan", policy_fn=_constant_policy)
 
 
 def test_equilibrium_latent_has_zero_v(setup):

@@ -14,6 +14,9 @@ Controller modes (``make_controller``):
 
 ``closed_loop_v`` runs ``K`` episodes (one per key) of one controller; ``population_closed_loop_v`` vmaps it over a
 leading population axis of the controller's params. Both are jitted; the environment, configs and mode are static.
+In policy mode ``policy_fn(ctrl_params, obs) -> action`` may replace TD-MPC's policy (default
+``tdmpc.planner.policy_action``), e.g. a masked policy whose ``ctrl_params`` are shared dense weights plus per-unit
+masks; pass a module-level function (it is a static argument: a new function object recompiles).
 """
 
 from __future__ import annotations
@@ -50,16 +53,28 @@ def encode(model_cfg: ModelConfig, params, obs: jax.Array) -> jax.Array:
     return TOLD(model_cfg).apply(params, obs, method=TOLD.encode)
 
 
-def make_controller(ctrl_params, cfg: TDMPCConfig, mode: str) -> tuple[Controller, Any]:
+PolicyFn = Callable[[Any, jax.Array], jax.Array]
+
+
+def make_controller(ctrl_params, cfg: TDMPCConfig, mode: str, policy_fn: PolicyFn | None = None
+                    ) -> tuple[Controller, Any]:
     """``(act, initial carry)`` of a TD-MPC controller in ``mode`` (``"policy"`` or ``"plan"``) for one
-    environment, in ``compact_jax.envs.rollout``'s ``act(carry, state, key) -> (action, carry)`` form."""
+    environment, in ``compact_jax.envs.rollout``'s ``act(carry, state, key) -> (action, carry)`` form.
+
+    ``policy_fn(ctrl_params, obs) -> action`` replaces the policy in ``"policy"`` mode (default: TD-MPC's
+    ``tanh(μ_π(h(obs)))``).
+    """
     if mode == "policy":
 
         def act_policy(carry, state, key):
             del key
-            return policy_action(ctrl_params, state.obs, cfg), carry
+            if policy_fn is None:
+                return policy_action(ctrl_params, state.obs, cfg), carry
+            return policy_fn(ctrl_params, state.obs), carry
 
         return act_policy, ()
+    if policy_fn is not None:
+        raise ValueError(f"policy_fn replaces the policy of mode 'policy' only, not of mode {mode!r}")
     if mode == "plan":
 
         def act_plan(carry, state, key):
@@ -101,8 +116,8 @@ def _v_features(ref_params, v_variables, cfg: TDMPCConfig, lyap_cfg: LyapunovCon
     return features
 
 
-def _closed_loop_v(ref_params, ctrl_params, v_variables, keys, *, env, cfg, lyap_cfg, mode, length):
-    act, carry = make_controller(ctrl_params, cfg, mode)
+def _closed_loop_v(ref_params, ctrl_params, v_variables, keys, *, env, cfg, lyap_cfg, mode, length, policy_fn):
+    act, carry = make_controller(ctrl_params, cfg, mode, policy_fn)
     features = _v_features(ref_params, v_variables, cfg, lyap_cfg)
 
     def one(key):
@@ -113,7 +128,7 @@ def _closed_loop_v(ref_params, ctrl_params, v_variables, keys, *, env, cfg, lyap
     return jax.vmap(one)(keys)
 
 
-_STATIC = ("env", "cfg", "lyap_cfg", "mode", "length")
+_STATIC = ("env", "cfg", "lyap_cfg", "mode", "length", "policy_fn")
 
 
 @partial(jax.jit, static_argnames=_STATIC)
@@ -128,6 +143,7 @@ def closed_loop_v(
     lyap_cfg: LyapunovConfig,
     mode: str = "policy",
     length: int | None = None,
+    policy_fn: PolicyFn | None = None,
 ) -> ClosedLoopTrace:
     """``K = len(keys)`` closed-loop episodes of the controller ``ctrl_params``, scored through the dense reference.
 
@@ -140,12 +156,13 @@ def closed_loop_v(
       env, cfg, lyap_cfg: the environment and configs (static).
       mode: ``"policy"`` or ``"plan"`` (static, see the module docstring).
       length: steps per episode (static; default ``env.episode_length`` = 125).
+      policy_fn: ``(ctrl_params, obs) -> action`` replacing TD-MPC's policy in ``"policy"`` mode (static).
 
     Returns:
       ``ClosedLoopTrace`` with ``v``, ``angle`` of shape ``(K, T+1)`` and ``reward`` ``(K, T)``.
     """
     return _closed_loop_v(ref_params, ctrl_params, v_variables, keys, env=env, cfg=cfg, lyap_cfg=lyap_cfg,
-                          mode=mode, length=length)
+                          mode=mode, length=length, policy_fn=policy_fn)
 
 
 @partial(jax.jit, static_argnames=_STATIC)
@@ -160,8 +177,9 @@ def population_closed_loop_v(
     lyap_cfg: LyapunovConfig,
     mode: str = "policy",
     length: int | None = None,
+    policy_fn: PolicyFn | None = None,
 ) -> ClosedLoopTrace:
     """``closed_loop_v`` for ``P`` controllers at once: ``population_params`` has a leading axis ``P`` on every
     leaf; every controller runs the same ``K`` starts. Returns traces of shape ``(P, K, T+1)`` / ``(P, K, T)``."""
-    run = partial(_closed_loop_v, env=env, cfg=cfg, lyap_cfg=lyap_cfg, mode=mode, length=length)
+    run = partial(_closed_loop_v, env=env, cfg=cfg, lyap_cfg=lyap_cfg, mode=mode, length=length, policy_fn=policy_fn)
     return jax.vmap(run, in_axes=(None, 0, None, None))(ref_params, population_params, v_variables, keys)
