@@ -48,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", choices=DATA_CONTROLLERS, default="policy",
                    help="closed loop that produces the data: the agent's policy alone (default), its MPPI planner "
                         "(slow on CPU: lower --episodes), or the scripted swing-up")
-    p.add_argument("--episodes", type=int, default=128, help="training episodes (half random starts, half perturbed)")
+    p.add_argument("--episodes", type=int, default=384, help="training episodes (half random starts, half perturbed)")
     p.add_argument("--val-episodes", type=int, default=32, help="fresh random-start episodes to check V on")
     p.add_argument("--perturb-steps", type=int, default=3,
                    help="perturbed starts: agent steps of random torque before the controller takes over")

@@ -20,6 +20,7 @@ def agent(tmp_path_factory):
     return save_agent(path, CFG, init_params(CFG.model, jax.random.key(0))), init_params(CFG.model, jax.random.key(0))
 
 
+@pytest.mark.slow
 def test_train_then_report(agent, tmp_path, capsys):
     path, params = agent
     result = train_lyapunov.main(["--checkpoint", str(path), "--controller", "scripted", "--episodes", "4",
@@ -58,3 +59,15 @@ def test_clear_errors(agent, tmp_path):
     with pytest.raises(SystemExit, match="no Lyapunov function"):
         lyapunov_report.main(["--checkpoint", str(path), "--lyapunov", str(tmp_path / "none"),
                               "--out", str(tmp_path / "r")])
+
+
+@pytest.mark.slow
+def test_shipped_v_certifies_the_shipped_agent_and_not_an_untrained_one(tmp_path, capsys):
+    """Issue 5's acceptance on the package defaults: trained agent stable with 0 violations, untrained one not."""
+    out = tmp_path / "shipped"
+    lyapunov_report.main(["--out", str(out), "--episodes", "5", "--seed", "0"])  # exits 1 if the expectation fails
+    assert "met" in capsys.readouterr().out
+    results = json.loads((out / "results.json").read_text())
+    assert results["trained"]["all_stable"] and results["trained"]["violations"] == 0
+    assert results["trained"]["final_v_max"] < 0.01
+    assert not results["untrained"]["all_stable"]

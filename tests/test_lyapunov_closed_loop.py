@@ -34,6 +34,7 @@ def setup():
     return env, ref, v_variables, keys
 
 
+@pytest.mark.slow
 def test_population_traces_are_per_controller_and_use_the_reference_encoder(setup):
     env, ref, v_variables, keys = setup
     others = [init_params(CFG.model, jax.random.key(10 + i)) for i in range(2)]
@@ -64,6 +65,7 @@ def test_population_traces_are_per_controller_and_use_the_reference_encoder(setu
     assert population_closed_loop_v._cache_size() == compiled
 
 
+@pytest.mark.slow
 def test_policy_mode_follows_the_policy_and_plan_mode_runs(setup):
     env, ref, v_variables, keys = setup
     act, carry = make_controller(ref, CFG, "policy")

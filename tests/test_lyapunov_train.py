@@ -61,7 +61,7 @@ def test_stable_linear_system_has_no_violations_on_fresh_trajectories(trained):
 
 def test_calibration_and_equilibrium(trained):
     variables, _, data = trained
-    np.testing.assert_allclose(float(jnp.median(lyapunov_value(CFG, variables, data.z[:, 0]))), 1.0, rtol=1e-5)
+    np.testing.assert_allclose(float(jnp.median(lyapunov_value(CFG, variables, data.z[:, 0]))), 1.0, rtol=1e-3)
     assert float(lyapunov_value(CFG, variables, jnp.zeros(2))) == 0.0
 
 

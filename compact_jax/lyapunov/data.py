@@ -106,10 +106,12 @@ def pendulum_labels(
 
     An episode *converges* when its pole stays within ``tolerance_deg`` of upright from a step ``s`` to the end
     (``metrics.angle_metrics``) with at least ``hold`` steps there. Its steps ``t < s`` move toward equilibrium
-    (decrease) and its target is the cost to go ``Σ_{k≥t} c(θ_k) / c_ref`` with ``c(θ) = min(1, (θ/θ_c)²)``,
-    ``θ_c = cost_angle_deg``: one unit per step far from upright (a time to go there), quadratic near it, so V is
-    smooth at the equilibrium; ``c_ref`` is the median over converging episodes of the cost to go from their
-    start, so a typical start has V ≈ 1. A non-converging episode's partial cost to go is a lower bound on V
+    (decrease) and its target is the cost to go ``Σ_{k≥t} c(θ_k) / c_ref`` with
+    ``c(θ) = min(1, ((|θ| − θ_0)₊ / (θ_c − θ_0))²)``, ``θ_0 = tolerance_deg``, ``θ_c = cost_angle_deg``: one unit
+    per step far from upright (a time to go there), falling smoothly to 0 at the edge of the upright zone and 0
+    inside it, so a balancing pendulum (which keeps jittering by a few degrees) has V ≈ 0 and V is continuous at
+    the zone's edge; ``c_ref`` is the median over converging episodes of the cost to go from their start, so a
+    typical start has V ≈ 1. A non-converging episode's partial cost to go is a lower bound on V
     (its true cost to go is larger). States with the pole below horizontal get the lower bound ``far_level``.
     """
     angle = jnp.asarray(angle)
@@ -118,7 +120,10 @@ def pendulum_labels(
     t1 = angle.shape[1]
     settle = angle_metrics(angle, tolerance_deg)["angle_settle_step"]
     converged = settle <= t1 - hold
-    cost = jnp.minimum(1.0, (angle / math.radians(cost_angle_deg)) ** 2)
+    if not 0 <= tolerance_deg < cost_angle_deg:
+        raise ValueError(f"need 0 <= tolerance_deg < cost_angle_deg, got {tolerance_deg}, {cost_angle_deg}")
+    excess = jnp.maximum(jnp.abs(angle) - math.radians(tolerance_deg), 0.0)
+    cost = jnp.minimum(1.0, (excess / math.radians(cost_angle_deg - tolerance_deg)) ** 2)
     to_go = cost_to_go(cost)
     c_ref = jnp.nanmedian(jnp.where(converged, to_go[:, 0], jnp.nan))
     to_go = to_go / jnp.where(jnp.isfinite(c_ref) & (c_ref > 0), c_ref, 1.0)

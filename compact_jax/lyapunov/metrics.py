@@ -19,7 +19,8 @@ pure functions (jit- and vmap-friendly). Per episode (``episode_metrics``):
 ``aggregate`` sums up ``K`` episodes (last axis) for a controller.
 
 ``v0_floor`` keeps episodes that start almost upright (V_0 ≈ 0) from being judged against a vanishing scale; it is
-in units of V, which ``compact_jax.lyapunov.train`` calibrates to 1 at the hanging rest state.
+in units of V, which ``compact_jax.lyapunov.train`` calibrates so that a typical start has V = 1 (a start at −1°
+with the trained agent balancing after it reads V ≈ 0.003 while the pole jitters by ±2°).
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ class StabilityCriteria:
     tol: float = 0.05
     settle_frac: float = 0.01
     final_frac: float = 0.01
-    v0_floor: float = 0.05
+    v0_floor: float = 0.2
 
     def __post_init__(self):
         for name in ("tol", "settle_frac", "final_frac"):

@@ -1,11 +1,15 @@
 """A neural Lyapunov function on TD-MPC's latent space (COM-PACT, Sec. "Performance Evaluation Function").
 
-    V(z) = c · ( ‖φ(ẑ) − φ(ẑ*)‖² + ε‖ẑ − ẑ*‖² ),     ẑ = z / s  (per-dimension scale s of the latents)
+    w(z) = c · ( ‖φ(ẑ) − φ(ẑ*)‖² + ε‖ẑ − ẑ*‖² ),     ẑ = z / s  (per-dimension scale s of the latents)
+    V(z) = g(w(z)),   g(w) = (1 + κ) w² / (w + κ)
 
 with ``z*`` the latent of the upright pendulum at rest (three identical upright frames) under the dense reference
-encoder, ``φ`` an MLP and ``c > 0`` a calibration constant (``V = 1`` at the hanging rest state once trained, see
-``compact_jax.lyapunov.train``). V is positive definite by construction: both terms are sums of squares and the
-second is > 0 for ``z ≠ z*`` (the form of Chang et al. 2019 / REFERENCE.md "Neural Lyapunov functions").
+encoder, ``φ`` an MLP and ``c > 0`` a calibration constant (``V ≈ 1`` at a typical start once trained, see
+``compact_jax.lyapunov.train``). ``w`` is the positive definite form of Chang et al. 2019 / REFERENCE.md "Neural
+Lyapunov functions": both terms are sums of squares and the second is > 0 for ``z ≠ z*``. ``g`` is strictly
+increasing with ``g(0) = 0`` and ``g(1) = 1``, so V is positive definite too and decreases exactly where ``w``
+does; below the knee ``κ`` it is quadratic (``g(w) ≈ w²/κ``), which keeps the small residual of a learned ``w``
+around a balancing pendulum (which never sits exactly at z*) from reading as a distance from equilibrium.
 
 ``V(z*) = 0`` holds *exactly*, not just up to rounding: the network works on ``u = (z − z*)/s`` and every hidden
 layer is ``g(x) = σ(Wx + b) − σ(b)``, the output layer ``Wx`` without bias, so ``u = 0`` gives exactly zero at
@@ -36,13 +40,15 @@ _ACTIVATIONS = {"tanh": jnp.tanh, "softplus": jax.nn.softplus}
 class LyapunovConfig:
     """Architecture of ``LyapunovNet``: φ is ``latent_dim → hidden… → features``.
 
-    ``eps``: weight ε of the quadratic term that makes V strictly positive away from z* (in standardised units).
+    ``eps``: weight ε of the quadratic term that makes V strictly positive away from z* (in standardised units);
+    ``knee``: κ of the output map ``g`` (0 makes ``V = w``).
     """
 
     latent_dim: int = 50
     hidden: tuple[int, ...] = (128, 128)
     features: int = 64
-    eps: float = 1e-3
+    eps: float = 1e-5
+    knee: float = 1.0
     activation: str = "tanh"
 
     def __post_init__(self):
@@ -53,6 +59,8 @@ class LyapunovConfig:
             )
         if not self.eps > 0:
             raise ValueError(f"eps must be > 0 for V to be positive definite, got {self.eps}")
+        if not self.knee >= 0:
+            raise ValueError(f"knee must be >= 0, got {self.knee}")
         if self.activation not in _ACTIVATIONS:
             raise ValueError(f"unknown activation {self.activation!r}; choose one of {sorted(_ACTIVATIONS)}")
 
@@ -112,7 +120,22 @@ class LyapunovNet(nn.Module):
         for i, width in enumerate(c.hidden):
             h = _ZeroPreservingDense(width, c.activation, name=f"layer_{i}")(h)
         phi = nn.Dense(c.features, use_bias=False, kernel_init=nn.initializers.lecun_normal(), name="out")(h)
-        return out_scale * (jnp.sum(phi**2, axis=-1) + c.eps * jnp.sum(u**2, axis=-1))
+        w = out_scale * (jnp.sum(phi**2, axis=-1) + c.eps * jnp.sum(u**2, axis=-1))
+        return knee_map(w, c.knee)
+
+
+def knee_map(w: jax.Array, knee: float) -> jax.Array:
+    """``g(w) = (1 + κ) w² / (w + κ)`` (the identity for κ = 0): strictly increasing on w ≥ 0, g(0) = 0, g(1) = 1."""
+    if knee == 0:
+        return w
+    return (1.0 + knee) * w**2 / (w + knee)
+
+
+def inverse_knee_map(v: jax.Array, knee: float) -> jax.Array:
+    """``w`` with ``knee_map(w, knee) = v`` for v ≥ 0 (the positive root of ``(1 + κ) w² − v w − v κ = 0``)."""
+    if knee == 0:
+        return v
+    return (v + jnp.sqrt(v**2 + 4.0 * (1.0 + knee) * knee * v)) / (2.0 * (1.0 + knee))
 
 
 def init_lyapunov(

@@ -15,8 +15,10 @@ The data are ``N`` episodes of latents ``z_0 … z_T`` with masks saying where e
 - lower bounds, where V must be at least some value: ``max(0, lower − V)²`` (e.g. the partial cost to go of an
   episode that never converges, or a floor on states far from equilibrium), so V cannot vanish away from it.
 
-After training ``calibrate`` rescales V exactly so that the median V of the episodes' first states is 1: a typical
-start has V = 1, the unit of ``StabilityCriteria.v0_floor``. The update is pure and jitted; ``fit_lyapunov`` scans
+The loss is computed on ``w``, V before its knee map (``model.knee_map``, strictly increasing, so ``w`` and V
+decrease together), so the map's flat region near 0 cannot starve the gradients. After training ``calibrate``
+rescales V exactly so that the median V of the episodes' first states is 1: a typical start has V = 1, the unit of
+``StabilityCriteria.v0_floor``. The update is pure and jitted; ``fit_lyapunov`` scans
 it in chunks under a progress bar, deterministic for a given key.
 """
 
@@ -34,7 +36,8 @@ from flax import struct
 from tqdm.auto import tqdm
 
 from compact_jax.lyapunov.metrics import StabilityCriteria
-from compact_jax.lyapunov.model import CONSTANTS, LyapunovConfig, LyapunovNet, constants, init_lyapunov
+from compact_jax.lyapunov.model import (CONSTANTS, LyapunovConfig, LyapunovNet, constants, init_lyapunov,
+                                        inverse_knee_map)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,14 +45,15 @@ class LyapunovTrainConfig:
     """Settings of ``fit_lyapunov`` (see the module docstring for the loss terms).
 
     ``alpha``: relative decrease required per step (the hinge's ``1 − α``); ``margin``: decrease required per step
-    in units of ``V_ref``. ``input_noise``: std of Gaussian noise added to every latent during training, in units
-    of the latent scale (a smoothness prior: V must hold up to latent jitter). ``batch_episodes``:
+    in units of ``V_ref``. ``input_noise``: relative std of Gaussian noise added to every latent during training,
+    in standardised units and proportional to the latent's RMS distance from z* (a smoothness prior that V must
+    hold up to latent jitter, which leaves the equilibrium's neighbourhood sharp). ``batch_episodes``:
     episodes per update. Adam with a cosine decay from ``lr`` to ``lr · lr_final_frac``, gradients clipped to
     ``grad_clip_norm``. ``scale_floor``: latent scales below this fraction of the mean scale are raised to it, so
     dead latent dimensions are not amplified. ``chunk``: updates per jitted scan (one progress-bar tick).
     """
 
-    steps: int = 3000
+    steps: int = 6000
     batch_episodes: int = 32
     lr: float = 3e-3
     lr_final_frac: float = 0.05
@@ -151,7 +155,9 @@ def lyapunov_loss(
     """The training loss of the module docstring and its terms (plus the fraction of decrease steps violated)."""
     net = LyapunovNet(lyap_cfg)
     variables = {"params": params, CONSTANTS: consts}
-    z = batch.z + tcfg.input_noise * consts["scale"] * jax.random.normal(key, batch.z.shape)
+    u = (batch.z - consts["z_star"]) / consts["scale"]
+    radius = jnp.linalg.norm(u, axis=-1, keepdims=True) / jnp.sqrt(u.shape[-1])
+    z = batch.z + tcfg.input_noise * radius * consts["scale"] * jax.random.normal(key, batch.z.shape)
     v = net.apply(variables, z)  # (B, T+1)
     v_ref = jax.lax.stop_gradient(jnp.maximum(v[:, :1], criteria.v0_floor))
     excess = (v[:, 1:] - (1.0 - tcfg.alpha) * v[:, :-1]) / v_ref + tcfg.margin
@@ -207,10 +213,10 @@ def train_chunk(
 
 
 def calibrate(lyap_cfg: LyapunovConfig, variables: dict, z_reference: jax.Array) -> dict:
-    """``variables`` with the output scale set so that the median of V over the latents ``z_reference`` (..., d) is
-    1 (V stays positive definite)."""
-    v = LyapunovNet(lyap_cfg).apply(variables, z_reference)
-    median = jnp.median(v)
+    """``variables`` with the output scale set so that the median of ``w`` (V before the knee map) over the latents
+    ``z_reference`` (..., d) is 1, hence the median of V too (V stays positive definite)."""
+    w = inverse_knee_map(LyapunovNet(lyap_cfg).apply(variables, z_reference), lyap_cfg.knee)
+    median = jnp.median(w)
     if not bool(jnp.isfinite(median) & (median > 0)):
         raise ValueError(f"cannot calibrate V: its median over the reference states is {float(median)}")
     c = variables[CONSTANTS]
@@ -226,7 +232,7 @@ def fit_lyapunov(
     criteria: StabilityCriteria = StabilityCriteria(),
     progress: bool = True,
 ) -> tuple[dict, list[dict[str, float]]]:
-    """Train V on ``data`` with equilibrium ``z_star``.
+    """Train V on ``data`` with equilibrium ``z_star`` (the loss on ``w``, V before the knee map).
 
     Returns the calibrated variables (``V(z_star) = 0``; median V of the episodes' first states 1) and the log: one
     row of mean loss terms per chunk of ``tcfg.chunk`` updates.
@@ -242,12 +248,13 @@ def fit_lyapunov(
     consts = variables[CONSTANTS]
     params = variables["params"]
     state = TrainState(params, make_optimizer(tcfg).init(params), jnp.zeros((), jnp.int32))
+    w_cfg = dataclasses.replace(lyap_cfg, knee=0.0)
     sizes = [tcfg.chunk] * (tcfg.steps // tcfg.chunk) + ([tcfg.steps % tcfg.chunk] if tcfg.steps % tcfg.chunk else [])
     log = []
     with tqdm(total=tcfg.steps, desc="train V", unit="update", disable=not progress) as bar:
         for i, size in enumerate(sizes):
             state, logs = train_chunk(state, consts, data, jax.random.fold_in(k_train, i), num_updates=size,
-                                      lyap_cfg=lyap_cfg, tcfg=tcfg, criteria=criteria)
+                                      lyap_cfg=w_cfg, tcfg=tcfg, criteria=criteria)
             row = {"step": int(state.step), **{k: float(v) for k, v in logs.items()}}
             if not np.isfinite(row["loss"]):
                 raise FloatingPointError(f"V training diverged at update {row['step']}: loss {row['loss']}")
