@@ -19,19 +19,19 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from compact_jax.envs import PendulumSwingup
-from compact_jax.io import atomic_savefig, atomic_write_json, ensure_out_dir
+from compact_jax.io import atomic_write_json, ensure_out_dir
 from compact_jax.lyapunov.certificate import local_certificate
 from compact_jax.lyapunov.closed_loop import MODES, population_closed_loop_v
 from compact_jax.lyapunov.io import load_lyapunov, lyapunov_path
 from compact_jax.lyapunov.metrics import StabilityCriteria, stability_metrics, to_python
 from compact_jax.tdmpc.checkpoint import default_checkpoint_path, load_agent
+from experiments.plots import plot_v_traces
 from compact_jax.tdmpc.model import init_params
 
 AGENTS = ("trained", "untrained")
@@ -53,31 +53,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", choices=MODES, default="policy",
                    help="how both agents act: the policy alone (default, what the search judges) or the MPPI planner")
     return p
-
-
-def _plot(path: Path, traces: dict, criteria: StabilityCriteria, controller: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_v, ax_a) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
-    for name in AGENTS:
-        v, angle = traces[name]["v"], np.degrees(np.abs(traces[name]["angle"]))
-        steps = np.arange(v.shape[1])
-        colour = _COLOURS[name]
-        ax_v.plot(steps, v.mean(0), color=colour, lw=2.5, label=f"{name} (mean)")
-        ax_v.fill_between(steps, v.min(0), v.max(0), color=colour, alpha=0.25, label=f"{name} (min–max)")
-        ax_a.plot(steps, angle.mean(0), color=colour, lw=2.0, label=name)
-        ax_a.fill_between(steps, angle.min(0), angle.max(0), color=colour, alpha=0.2)
-    ax_v.set(ylabel="V(z)", title=f"Lyapunov function over {traces['trained']['v'].shape[0]} episodes ({controller})")
-    ax_v.legend()
-    ax_a.axhline(8.0, color="k", ls="--", lw=0.8, label="8° (reward zone)")
-    ax_a.set(xlabel="agent step", ylabel="|angle| (deg)", ylim=(0, 185))
-    ax_a.legend()
-    fig.tight_layout()
-    atomic_savefig(fig, path)
-    plt.close(fig)
 
 
 def _fmt(x, spec: str) -> str:
@@ -125,7 +100,8 @@ def main(argv: list[str] | None = None) -> dict:
             "settings": {**settings, **({"untrained_seed": args.untrained_seed} if name == "untrained" else {})},
         }
     atomic_write_json(out / "results.json", result)
-    _plot(out / "lyapunov_trained_vs_untrained.png", traces, criteria, args.controller)
+    plot_v_traces(out / "lyapunov_trained_vs_untrained.png", traces, _COLOURS,
+                  f"Lyapunov function over {args.episodes} episodes ({args.controller})")
 
     print(f"{'agent':<10} {'stable':>7} {'violations':>10} {'sum_incr':>9} {'settle':>7} {'final_v':>9} "
           f"{'angle settled':>13} {'return':>7} {'rho(J)':>7} {'ball':>5}")

@@ -1,9 +1,10 @@
 """Toy Flax models for the pruning tests, each rebuildable at any width.
 
-Every model takes ``w``: ``{module path: features}``, the same mapping ``compact`` returns, so a compacted model
-is ``type(model)(w=widths)``. ``CASES[name] = (model class, default widths, example input shapes, make_fn)``, where
-``make_fn(model)`` is the traced function ``fn(params, *inputs)``; ``build``, ``init`` and ``random_inputs`` assemble
-them.
+Every model is built from ``w``: ``{module path: features}``, the same mapping ``compact`` returns, so a compacted
+model is ``build(case, widths)``. ``CASES[name] = (model constructor taking w=, default widths, example input
+shapes, make_fn)``, where ``make_fn(model)`` is the traced function ``fn(params, *inputs)``; ``build``, ``init`` and
+``random_inputs`` assemble them. ``toy_told`` is the real ``TOLD`` at a toy size (its per-module widths come from
+``ModelConfig.with_widths``).
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ import numpy as np
 
 from compact_jax.pruning import KeptUnitsLayerNorm
 from compact_jax.search.closed_loop import told_closed_loop_fn
+from compact_jax.tdmpc.config import ModelConfig
+from compact_jax.tdmpc.model import TOLD
 
 
 class Residual(nn.Module):
@@ -108,72 +111,13 @@ class SharedInput(nn.Module):
         return y1 + y2 + y3
 
 
-class _Head(nn.Module):
-    """Dense, ELU, Dense, ELU, Dense (TD-MPC's mlp) or, with ``norm``, Dense, LayerNorm, tanh, Dense, ELU, Dense."""
-
-    w: Mapping[str, int]
-    prefix: str
-    norm: bool = False
-
-    @nn.compact
-    def __call__(self, x):
-        w = lambda k: self.w[f"{self.prefix}/Dense_{k}"]  # noqa: E731
-        x = nn.Dense(w(0), name="Dense_0")(x)
-        x = jnp.tanh(KeptUnitsLayerNorm(name="LayerNorm_0")(x)) if self.norm else nn.elu(x)
-        x = nn.elu(nn.Dense(w(1), name="Dense_1")(x))
-        return nn.Dense(w(2), name="Dense_2")(x)
+TOY_TOLD = ModelConfig(obs_shape=(9, 9, 3), kernel_sizes=(3, 3), strides=(2, 1), num_channels=4, latent_dim=6,
+                       mlp_dim=8)
 
 
-class _Encoder(nn.Module):
-    """x/255, two VALID convs with ReLU, flatten, Dense: TD-MPC's encoder, smaller."""
-
-    w: Mapping[str, int]
-
-    @nn.compact
-    def __call__(self, obs):
-        x = obs.astype(jnp.float32) / 255.0
-        for i, (k, s) in enumerate([(3, 2), (3, 1)]):
-            x = nn.relu(nn.Conv(self.w[f"encoder/Conv_{i}"], (k, k), strides=(s, s), padding="VALID")(x))
-        return nn.Dense(self.w["encoder/Dense_0"])(x.reshape((x.shape[0], -1)))
-
-
-class ToyTOLD(nn.Module):
-    """A small TOLD (Hansen et al. 2022) with per-module widths and kept-units LayerNorms in the Q-functions."""
-
-    w: Mapping[str, int]
-
-    def setup(self):
-        self.encoder = _Encoder(self.w)
-        self.dynamics = _Head(self.w, "dynamics")
-        self.reward = _Head(self.w, "reward")
-        self.policy = _Head(self.w, "pi", name="pi")
-        self.q1 = _Head(self.w, "q1", norm=True)
-        self.q2 = _Head(self.w, "q2", norm=True)
-
-    def encode(self, obs):
-        return self.encoder(obs)
-
-    def next(self, z, a):
-        za = jnp.concatenate([z, a], axis=-1)
-        return self.dynamics(za), self.reward(za)[..., 0]
-
-    def pi(self, z):
-        return jnp.tanh(self.policy(z))
-
-    def Q(self, z, a):  # noqa: N802
-        za = jnp.concatenate([z, a], axis=-1)
-        return self.q1(za)[..., 0], self.q2(za)[..., 0]
-
-    def __call__(self, obs, a):
-        z = self.encode(obs)
-        return self.next(z, a), self.Q(z, a), self.pi(z)
-
-
-def _toy_told_widths(latent=6, hidden=8, channels=4, action=1) -> dict[str, int]:
-    w = {"encoder/Conv_0": channels, "encoder/Conv_1": channels, "encoder/Dense_0": latent}
-    for head, out in (("dynamics", latent), ("reward", 1), ("pi", action), ("q1", 1), ("q2", 1)):
-        w.update({f"{head}/Dense_0": hidden, f"{head}/Dense_1": hidden, f"{head}/Dense_2": out})
-    return w
+def toy_told(w: Mapping[str, int]) -> TOLD:
+    """The real TOLD at toy size (9×9×3 pixels, two convs, latent 6, hidden 8), with per-module widths ``w``."""
+    return TOLD(TOY_TOLD.with_widths(w))
 
 
 def _apply(model):
@@ -192,7 +136,7 @@ CASES = {
         [(2, 4)],
         _apply,
     ),
-    "toy_told": (ToyTOLD, _toy_told_widths(), [(1, 9, 9, 3), (2, 1, 1)], told_closed_loop_fn),
+    "toy_told": (toy_told, TOY_TOLD.module_widths(), [(1, 9, 9, 3), (2, 1, 1)], told_closed_loop_fn),
 }
 
 

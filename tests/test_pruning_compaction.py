@@ -19,7 +19,7 @@ from compact_jax.pruning import (
     count_flops,
     find_groups,
     load_compacted,
-    make_masks,
+    masked_params,
     module_widths,
     save_compacted,
 )
@@ -42,7 +42,7 @@ def _setup(case):
 def test_compacted_model_equals_masked_model(case, data):
     fn, jit_fn, params, groups, xs = _setup(case)
     c = np.array(data.draw(st.lists(st.floats(0, 1), min_size=len(groups), max_size=len(groups))), np.float32)
-    masked = jax.tree.map(jnp.multiply, params, make_masks(groups, params, c))
+    masked = masked_params(groups, params, c)
     small, widths = compact(groups, params, c)
     _, small_fn, _ = pm.build(case, widths)
     expected, got = jit_fn(masked, *xs), jax.jit(small_fn)(small, *xs)

@@ -2,6 +2,7 @@
 
     groups = find_groups(fn, params, *example_args)     # jaxpr dependency analysis → GroupSet
     masks = make_masks(groups, params, c)                # jit/vmap-able in c (one coefficient per group)
+    pruned = masked_params(groups, params, c)            # params * masks
     s = sparsity(groups, params, c)                      # exact removed / total parameters
     small, widths = compact(groups, params, c)           # physically smaller params + module widths
 
@@ -16,7 +17,7 @@ from compact_jax.pruning.groups import find_groups
 from compact_jax.pruning.importance import METHODS, rank, unit_scores
 from compact_jax.pruning.io import load_compacted, save_compacted
 from compact_jax.pruning.layers import KeptUnitsLayerNorm
-from compact_jax.pruning.masks import make_masks, unit_masks
+from compact_jax.pruning.masks import make_masks, masked_params, unit_masks
 from compact_jax.pruning.paths import leaf_paths
 from compact_jax.pruning.sparsity import coefficients_for_sparsity, removed_params, sparsity
 from compact_jax.pruning.types import COMPONENT, COUPLING, Group, GroupMember, GroupSet, PruningPlan
@@ -40,6 +41,7 @@ __all__ = [
     "leaf_paths",
     "load_compacted",
     "make_masks",
+    "masked_params",
     "module_widths",
     "rank",
     "removed_params",

@@ -35,6 +35,11 @@ def make_masks(groups: GroupSet, params, c):
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(params), masks)
 
 
+def masked_params(groups: GroupSet, params, c):
+    """``params * make_masks(groups, params, c)``: the pruned model at the dense shapes (jit/vmap-able in ``c``)."""
+    return jax.tree.map(jnp.multiply, params, make_masks(groups, params, c))
+
+
 def unit_masks(groups: GroupSet, c) -> list:
     """Per group, a boolean ``(n_units,)`` vector of the units that stay (jit/vmap-compatible in ``c``).
 

@@ -12,6 +12,8 @@ All configs are frozen, hashable dataclasses, so they can be static arguments of
 from __future__ import annotations
 
 import dataclasses
+import numbers
+from collections.abc import Mapping
 from typing import Any
 
 
@@ -42,6 +44,13 @@ class ModelConfig:
     The encoder is four VALID convolutions (kernels 7, 5, 3, 3) with ``num_channels`` channels; TD-MPC uses
     stride 2 everywhere at 84×84, which at 28×28 would shrink the image to nothing, so the seed paper's
     1,548,360-parameter model uses strides (2, 1, 1, 1): 28 → 11 → 7 → 5 → 3, i.e. 3·3·32 = 288 features.
+
+    ``widths``: per-module output widths that override the uniform ones, as ``(module path, features)`` pairs keyed
+    like the widths ``compact_jax.pruning.compact`` returns (``"encoder/Conv_1"``, ``"pi/Dense_0"``, …); a compacted
+    model is ``cfg.with_widths(widths)``. The scalar heads (``reward``, ``q1``, ``q2``: 1) and the policy output
+    (``action_dim``) are fixed; the latent may shrink, but ``encoder/Dense_0`` and ``dynamics/Dense_2`` produce the
+    same latent, so they must keep one width. Stored canonically — sorted, without entries equal to the uniform
+    width — so equal architectures compare (and hash) equal.
     """
 
     obs_shape: tuple[int, int, int] = (28, 28, 9)
@@ -52,6 +61,7 @@ class ModelConfig:
     latent_dim: int = 50
     mlp_dim: int = 512
     layer_norm_eps: float = 1e-5  # PyTorch's nn.LayerNorm default, as in TD-MPC's Q-functions
+    widths: tuple[tuple[str, int], ...] = ()
 
     def __post_init__(self):
         if len(self.kernel_sizes) != len(self.strides):
@@ -66,6 +76,57 @@ class ModelConfig:
                     f"encoder kernels {self.kernel_sizes} / strides {self.strides} shrink a "
                     f"{self.obs_shape[0]}-pixel image below one pixel"
                 )
+        object.__setattr__(self, "widths", self._canonical_widths(self.widths))
+
+    def _uniform_widths(self) -> dict[str, int]:
+        """Every module's width without overrides: conv channels, the latent, hidden and output features."""
+        w = {f"encoder/Conv_{i}": self.num_channels for i in range(len(self.kernel_sizes))}
+        w["encoder/Dense_0"] = self.latent_dim
+        for head, out in (("dynamics", self.latent_dim), ("reward", 1), ("pi", self.action_dim), ("q1", 1), ("q2", 1)):
+            w.update({f"{head}/Dense_0": self.mlp_dim, f"{head}/Dense_1": self.mlp_dim, f"{head}/Dense_2": out})
+        return w
+
+    def _canonical_widths(self, widths) -> tuple[tuple[str, int], ...]:
+        uniform = self._uniform_widths()
+        seen: dict[str, int] = {}
+        for item in widths:
+            try:
+                path, n = item
+            except (TypeError, ValueError):
+                raise ValueError(f"widths entries must be (module path, features) pairs, got {item!r}") from None
+            if path not in uniform:
+                raise ValueError(f"widths: unknown module path {path!r}; the modules are {sorted(uniform)}")
+            if path in seen:
+                raise ValueError(f"widths: module path {path!r} is given twice")
+            if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1:
+                raise ValueError(f"widths: module {path!r} needs an integer width >= 1, got {n!r}")
+            seen[path] = int(n)
+        fixed = {"reward/Dense_2": 1, "pi/Dense_2": self.action_dim, "q1/Dense_2": 1, "q2/Dense_2": 1}
+        for path, n in fixed.items():
+            if seen.get(path, n) != n:
+                raise ValueError(f"widths: module {path!r} is a fixed output of width {n}, got {seen[path]}")
+        latent = (seen.get("encoder/Dense_0", self.latent_dim), seen.get("dynamics/Dense_2", self.latent_dim))
+        if latent[0] != latent[1]:
+            raise ValueError(
+                f"widths: encoder/Dense_0 ({latent[0]}) and dynamics/Dense_2 ({latent[1]}) both produce the latent, "
+                "so they need the same width"
+            )
+        return tuple(sorted((p, n) for p, n in seen.items() if n != uniform[p]))
+
+    def module_widths(self) -> dict[str, int]:
+        """``{module path: features}`` of every module with a kernel (the mapping ``compact`` returns)."""
+        return {**self._uniform_widths(), **dict(self.widths)}
+
+    def width(self, module: str) -> int:
+        """Output features of ``module`` (e.g. ``"pi/Dense_0"``), with its override if any."""
+        widths = self.module_widths()
+        if module not in widths:
+            raise ValueError(f"unknown module path {module!r}; the modules are {sorted(widths)}")
+        return widths[module]
+
+    def with_widths(self, widths: Mapping[str, int]) -> "ModelConfig":
+        """This architecture with per-module ``widths`` (e.g. those ``compact`` returns) replacing the overrides."""
+        return dataclasses.replace(self, widths=tuple(widths.items()))
 
     @property
     def encoder_out_size(self) -> int:
@@ -249,4 +310,9 @@ def _build(kind, d: dict[str, Any]):
     unknown = set(d) - names
     if unknown:
         raise ValueError(f"unknown {kind.__name__} fields: {sorted(unknown)}")
-    return kind(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+    return kind(**{k: _tuples(v) for k, v in d.items()})
+
+
+def _tuples(v):
+    """JSON lists back to (nested) tuples."""
+    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v

@@ -11,7 +11,8 @@ Five learned components around a latent state ``z``:
 The parameter tree is Flax's ``{"params": {"encoder": ..., "dynamics": ..., "reward": ..., "pi": ..., "q1": ...,
 "q2": ...}}``; the pruning library keys components on those six names. Inside them layers keep Flax's automatic
 names (``Conv_0`` … ``Conv_3``, ``Dense_0`` … ``Dense_2``, ``LayerNorm_0``). At the default size the online model has
-exactly 1,548,360 parameters (COM-PACT, Table 1).
+exactly 1,548,360 parameters (COM-PACT, Table 1). Every layer takes its width from ``ModelConfig.width`` (the uniform
+width unless ``ModelConfig.widths`` overrides it), so a compacted model (``compacted.compacted_agent``) is a TOLD too.
 
 Initialisation is TD-MPC's ``orthogonal_init``: orthogonal weights (gain √2 for the ReLU convolutions, 1 for linear
 layers), zero biases, and zero last layers for the reward and both Q-functions.
@@ -35,7 +36,7 @@ _ZERO = nn.initializers.zeros
 
 
 class Encoder(nn.Module):
-    """Pixels (..., H, W, 9) uint8 → latent (..., latent_dim): x/255, 4× (VALID conv, ReLU), flatten, linear."""
+    """Pixels (..., H, W, 9) uint8 → latent (..., latent): x/255, 4× (VALID conv, ReLU), flatten, linear."""
 
     cfg: ModelConfig
 
@@ -43,9 +44,9 @@ class Encoder(nn.Module):
     def __call__(self, obs: jax.Array) -> jax.Array:
         batch_shape = obs.shape[:-3]
         x = obs.reshape((-1, *obs.shape[-3:])).astype(jnp.float32) / 255.0
-        for kernel, stride in zip(self.cfg.kernel_sizes, self.cfg.strides):
+        for i, (kernel, stride) in enumerate(zip(self.cfg.kernel_sizes, self.cfg.strides)):
             x = nn.Conv(
-                self.cfg.num_channels,
+                self.cfg.width(f"encoder/Conv_{i}"),
                 (kernel, kernel),
                 strides=(stride, stride),
                 padding="VALID",
@@ -54,21 +55,22 @@ class Encoder(nn.Module):
             )(x)
             x = nn.relu(x)
         x = x.reshape((x.shape[0], -1))
-        z = nn.Dense(self.cfg.latent_dim, kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x)
-        return z.reshape((*batch_shape, self.cfg.latent_dim))
+        z = nn.Dense(self.cfg.width("encoder/Dense_0"), kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x)
+        return z.reshape((*batch_shape, z.shape[-1]))
 
 
 class MLP(nn.Module):
-    """TD-MPC's ``mlp``: Linear, ELU, Linear, ELU, Linear (used by dynamics, reward and pi)."""
+    """TD-MPC's ``mlp``: Linear, ELU, Linear, ELU, Linear (used by dynamics, reward and pi); ``hidden``: the two
+    hidden widths."""
 
-    hidden_dim: int
+    hidden: tuple[int, int]
     out_dim: int
     zero_last: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        x = nn.elu(nn.Dense(self.hidden_dim, kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x))
-        x = nn.elu(nn.Dense(self.hidden_dim, kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x))
+        x = nn.elu(nn.Dense(self.hidden[0], kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x))
+        x = nn.elu(nn.Dense(self.hidden[1], kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x))
         last_init = _ZERO if self.zero_last else _LINEAR_INIT
         return nn.Dense(self.out_dim, kernel_init=last_init, bias_init=_ZERO)(x)
 
@@ -78,16 +80,17 @@ class QFunction(nn.Module):
 
     The norm is ``KeptUnitsLayerNorm`` (``LayerNorm_0/{scale,bias}``, PyTorch's eps 1e-5): on a dense model it is
     ``nn.LayerNorm``; its statistics skip units whose scale is zero, so a param-masked model equals its compacted one.
+    ``hidden``: the two hidden widths.
     """
 
-    hidden_dim: int
+    hidden: tuple[int, int]
     eps: float
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        x = nn.Dense(self.hidden_dim, kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x)
+        x = nn.Dense(self.hidden[0], kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x)
         x = jnp.tanh(KeptUnitsLayerNorm(epsilon=self.eps, name="LayerNorm_0")(x))
-        x = nn.elu(nn.Dense(self.hidden_dim, kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x))
+        x = nn.elu(nn.Dense(self.hidden[1], kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x))
         return nn.Dense(1, kernel_init=_ZERO, bias_init=_ZERO)(x)[..., 0]
 
 
@@ -110,15 +113,19 @@ class TOLD(nn.Module):
 
     def setup(self):
         c = self.cfg
+
+        def hidden(name: str) -> tuple[int, int]:
+            return c.width(f"{name}/Dense_0"), c.width(f"{name}/Dense_1")
+
         self._encoder = Encoder(c, name="encoder")
-        self._dynamics = MLP(c.mlp_dim, c.latent_dim, name="dynamics")
-        self._reward = MLP(c.mlp_dim, 1, zero_last=True, name="reward")
-        self._pi = MLP(c.mlp_dim, c.action_dim, name="pi")
-        self._q1 = QFunction(c.mlp_dim, c.layer_norm_eps, name="q1")
-        self._q2 = QFunction(c.mlp_dim, c.layer_norm_eps, name="q2")
+        self._dynamics = MLP(hidden("dynamics"), c.width("dynamics/Dense_2"), name="dynamics")
+        self._reward = MLP(hidden("reward"), 1, zero_last=True, name="reward")
+        self._pi = MLP(hidden("pi"), c.action_dim, name="pi")
+        self._q1 = QFunction(hidden("q1"), c.layer_norm_eps, name="q1")
+        self._q2 = QFunction(hidden("q2"), c.layer_norm_eps, name="q2")
 
     def encode(self, obs: jax.Array) -> jax.Array:
-        """``z = h(s)``: uint8 pixels (..., 28, 28, 9) → latent (..., latent_dim)."""
+        """``z = h(s)``: uint8 pixels (..., 28, 28, 9) → latent (..., latent_dim, or its compacted width)."""
         return self._encoder(obs)
 
     def next(self, z: jax.Array, a: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -173,25 +180,29 @@ def component_param_counts(params) -> dict[str, int]:
 def forward_flops(cfg: ModelConfig) -> dict[str, int]:
     """Analytic FLOPs (2 per multiply-add) of one forward pass of each component for one input.
 
-    Counts the matrix products and convolutions only (biases, activations and norms are O(width) and ignored).
+    Counts the matrix products and convolutions only (biases, activations and norms are O(width) and ignored), at
+    the config's per-module widths.
     """
-    c = cfg
+    c, w = cfg, cfg.module_widths()
     size, cin, enc = c.obs_shape[0], c.obs_shape[2], 0
-    for k, s in zip(c.kernel_sizes, c.strides):
+    for i, (k, s) in enumerate(zip(c.kernel_sizes, c.strides)):
         size = (size - k) // s + 1
-        enc += 2 * size * size * k * k * cin * c.num_channels
-        cin = c.num_channels
-    enc += 2 * size * size * cin * c.latent_dim
-    za = c.latent_dim + c.action_dim
+        cout = w[f"encoder/Conv_{i}"]
+        enc += 2 * size * size * k * k * cin * cout
+        cin = cout
+    latent = w["encoder/Dense_0"]
+    enc += 2 * size * size * cin * latent
+    za = latent + c.action_dim
 
-    def mlp(d_in, d_out):
-        return 2 * (d_in * c.mlp_dim + c.mlp_dim * c.mlp_dim + c.mlp_dim * d_out)
+    def mlp(name, d_in):
+        h0, h1, out = (w[f"{name}/Dense_{k}"] for k in range(3))
+        return 2 * (d_in * h0 + h0 * h1 + h1 * out)
 
     return {
         "encoder": enc,
-        "dynamics": mlp(za, c.latent_dim),
-        "reward": mlp(za, 1),
-        "pi": mlp(c.latent_dim, c.action_dim),
-        "q1": mlp(za, 1),
-        "q2": mlp(za, 1),
+        "dynamics": mlp("dynamics", za),
+        "reward": mlp("reward", za),
+        "pi": mlp("pi", latent),
+        "q1": mlp("q1", za),
+        "q2": mlp("q2", za),
     }

@@ -1,0 +1,92 @@
+"""What the coefficient search minimises (COM-PACT, Sec. "Pruning Coefficient Search", Experiments I and II).
+
+Every controller of a generation is scored from its sparsity ``s`` (removed / all parameters) and the Lyapunov
+metrics of its ``K`` closed-loop episodes (``compact_jax.lyapunov.metrics.aggregate``):
+
+    instability = (1 − stable_fraction) + min(final_v_mean, 1) + min(sum_increase, 10) / 10
+
+zero exactly when every episode decreases V monotonically to ≈ 0 (``stable``) — the hard constraint — and graded
+otherwise so CMA-ES can climb back toward stability. ``performance = return_mean / 1000`` (the episode return's
+maximum is 1000).
+
+- ``Objective.sparsity_target(lo, hi)`` (Experiment I: s ∈ [lo, hi], stable, then the best return):
+  ``f = band_weight · gap(s) / (hi − lo) + stability_weight · instability − return_weight · performance``,
+  ``gap`` = distance of s from the band.
+- ``Objective.max_sparsity()`` (Experiment II: the largest stable sparsity):
+  ``f = −sparsity_weight · s + stability_weight · instability − return_weight · performance``.
+
+A controller is *feasible* when it is stable in every episode (and, for a target, inside the band); the search
+keeps the best feasible controller it has seen by ``score`` (lower is better).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+TARGET = "sparsity_target"
+MAX_SPARSITY = "max_sparsity"
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    kind: str
+    target_low: float = 0.0
+    target_high: float = 1.0
+    band_weight: float = 10.0
+    stability_weight: float = 30.0
+    sparsity_weight: float = 10.0
+    return_weight: float = 1.0
+
+    def __post_init__(self):
+        if self.kind not in (TARGET, MAX_SPARSITY):
+            raise ValueError(f"unknown objective {self.kind!r}; choose {TARGET!r} or {MAX_SPARSITY!r}")
+        if not 0.0 <= self.target_low < self.target_high <= 1.0:
+            raise ValueError(
+                f"the sparsity band [{self.target_low}, {self.target_high}] must satisfy 0 <= low < high <= 1"
+            )
+        for name in ("band_weight", "stability_weight", "sparsity_weight", "return_weight"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+
+    @classmethod
+    def sparsity_target(cls, low: float = 0.10, high: float = 0.11) -> Objective:
+        """Experiment I: the paper's target 10 % with tolerance +1 %."""
+        return cls(TARGET, target_low=low, target_high=high)
+
+    @classmethod
+    def max_sparsity(cls) -> Objective:
+        """Experiment II: no sparsity constraint, prune as much as stays stable."""
+        return cls(MAX_SPARSITY)
+
+    def gap(self, s):
+        """Distance of the sparsity ``s`` from the band (0 inside; always 0 for ``max_sparsity``)."""
+        if self.kind == MAX_SPARSITY:
+            return jnp.zeros_like(s)
+        return jnp.maximum(self.target_low - s, 0.0) + jnp.maximum(s - self.target_high, 0.0)
+
+    def fitness(self, s, metrics: dict):
+        """The value to minimise, for arrays of sparsities ``s`` and their aggregated metrics."""
+        perf = metrics["return_mean"] / 1000.0
+        f = self.stability_weight * instability(metrics) - self.return_weight * perf
+        if self.kind == TARGET:
+            return f + self.band_weight * self.gap(s) / (self.target_high - self.target_low)
+        return f - self.sparsity_weight * s
+
+    def feasible(self, s, metrics: dict):
+        return metrics["all_stable"] & (self.gap(s) <= 0.0)
+
+    def score(self, s, metrics: dict):
+        """Rank among feasible controllers: the best return (target) or the largest sparsity (then return)."""
+        perf = metrics["return_mean"] / 1000.0
+        if self.kind == TARGET:
+            return -perf
+        return -s - 1e-3 * perf
+
+
+def instability(metrics: dict):
+    """0 when every episode is stable; grows with unstable episodes, the final V and V's increases."""
+    final_v = jnp.nan_to_num(metrics["final_v_mean"], nan=1.0, posinf=1.0)
+    rise = jnp.nan_to_num(metrics["sum_increase"], nan=10.0, posinf=10.0)
+    return (1.0 - metrics["stable_fraction"]) + jnp.minimum(final_v, 1.0) + jnp.minimum(rise, 10.0) / 10.0

@@ -1,0 +1,214 @@
+"""What Experiments I and II share (COM-PACT, Sec. "Experiments"): flags, the search, verification and outputs.
+
+Pipeline: load the dense agent and its V (``compact_jax.search.problem``), pick ``--episodes`` fixed starts on
+which V certifies the dense loop, run evosax CMA-ES over the coefficients of the searched groups (one vmapped
+closed-loop evaluation per generation, ``compact_jax.search.cmaes``), then *verify* the best feasible controller
+on ``--verify-episodes`` fresh starts next to the dense one, compact it physically and save it.
+
+Writes into ``--out``: ``results.json``, ``search/`` (the resumable checkpoint and ``history.json``),
+``search_progress.png`` (convergence; every controller evaluated: sparsity against stable fraction),
+``lyapunov_dense_vs_pruned.png`` (V along the verification episodes) and ``pruned_model/`` (the compacted
+params with their pruning plan, ``compact_jax.pruning.load_compacted``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from compact_jax.io import atomic_savefig, atomic_write_json, ensure_out_dir
+from compact_jax.lyapunov.metrics import to_python
+from compact_jax.pruning import PruningPlan, coefficients_for_sparsity, compact, removed_params, save_compacted
+from compact_jax.search.cmaes import PRESETS, SearchConfig, run_cmaes
+from compact_jax.search.evaluate import evaluate_coefficients, make_evaluator
+from compact_jax.search.objective import TARGET, Objective
+from compact_jax.search.problem import (MODE_COMPONENTS, Problem, certified_starts, controller_sparsity,
+                                        episode_keys, load_problem)
+from compact_jax.tdmpc.config import PlannerConfig
+from experiments.plots import plot_v_traces
+
+CANDIDATE_FACTOR = 4  # candidate starts per certified search episode
+
+
+def uniform_coefficients(problem: Problem, target: float) -> np.ndarray:
+    """The searched groups' smallest uniform coefficient reaching sparsity ``target`` (ValueError if it can't)."""
+    c = coefficients_for_sparsity(target, problem.groups, which=problem.space.names)[list(problem.space.searched)]
+    if c.max() > problem.space.max_coefficient:
+        raise ValueError(f"sparsity {100 * target:.1f} % needs a coefficient {c.max():.3f} on the searched groups "
+                         f"{list(problem.space.names)}, above --max-coefficient {problem.space.max_coefficient}")
+    return c
+
+
+def add_search_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, help="output folder (results.json, figures, search/, pruned_model/)")
+    p.add_argument("--seed", type=int, default=0, help="seed of CMA-ES and of the episode starts (default 0)")
+    p.add_argument("--resume", action="store_true", help="continue the search checkpointed in OUT/search/")
+    p.add_argument("--checkpoint", default=None, help="dense TD-MPC agent (default: the shipped agent)")
+    p.add_argument("--lyapunov", default=None, help="its Lyapunov function (default: <checkpoint>/lyapunov)")
+    p.add_argument("--controller", choices=sorted(MODE_COMPONENTS), default="policy",
+                   help="policy (default: the policy network alone, searches the encoder and pi groups) or plan "
+                        "(the MPPI planner, searches every component group; GPU-sized)")
+    p.add_argument("--planner", choices=("full", "light"), default="full",
+                   help="with --controller plan: the agent's planner or PlannerConfig.light()")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="cpu",
+                   help="search size: cpu (population 32, 30 generations, 3 episodes), gpu (256, 40, 5) or tiny")
+    p.add_argument("--population", type=int, default=None, help="controllers per generation (overrides preset)")
+    p.add_argument("--generations", type=int, default=None, help="CMA-ES generations (overrides preset)")
+    p.add_argument("--episodes", type=int, default=None, help="episodes per controller in the search (overrides)")
+    p.add_argument("--std-init", type=float, default=None, help="CMA-ES initial step size in sample units")
+    p.add_argument("--verify-episodes", type=int, default=20,
+                   help="fresh episodes on which the best controller and the dense one are compared (default 20)")
+    p.add_argument("--max-coefficient", type=float, default=0.95,
+                   help="largest coefficient of a searched group (default 0.95; 1 would cut all but one unit)")
+    p.add_argument("--importance", choices=("l2", "l1"), default="l2",
+                   help="unit importance on the dense weights that orders pruning within a group (default l2)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def search_config(args) -> SearchConfig:
+    base = PRESETS[args.preset]()
+    overrides = {k: v for k, v in (("population", args.population), ("generations", args.generations),
+                                   ("episodes", args.episodes), ("std_init", args.std_init)) if v is not None}
+    try:
+        return dataclasses.replace(base, **overrides)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from e
+
+
+def build_problem(args) -> Problem:
+    if args.verify_episodes < 1:
+        raise SystemExit(f"error: --verify-episodes must be >= 1, got {args.verify_episodes}")
+    planner = PlannerConfig.light() if (args.controller == "plan" and args.planner == "light") else None
+    try:
+        return load_problem(args.checkpoint, args.lyapunov, args.controller, args.importance,
+                            args.max_coefficient, planner)
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"error: {e}") from e
+
+
+def _aggregate(out: dict, i: int) -> dict:
+    return to_python({k: v[i] for k, v in out["aggregate"].items()})
+
+
+def _plot_progress(path: Path, history: dict, objective: Objective) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows, ev = history["rows"], history["evaluated"]
+    gens = [r["generation"] for r in rows]
+    fig, (ax_f, ax_s) = plt.subplots(1, 2, figsize=(12, 4.5))
+    ax_f.plot(gens, [r["fitness_best"] for r in rows], "o-", ms=3, label="best fitness")
+    ax_f.plot(gens, [r["fitness_mean"] for r in rows], "-", alpha=0.6, label="mean fitness")
+    ax_f.set(xlabel="generation", ylabel="fitness (minimised)", title="CMA-ES convergence")
+    ax_f.legend()
+    s = 100 * np.asarray(ev["sparsity"])
+    sc = ax_s.scatter(s, ev["stable_fraction"], c=ev["generation"], s=8, cmap="viridis", alpha=0.7)
+    fig.colorbar(sc, ax=ax_s, label="generation")
+    if objective.kind == "sparsity_target":
+        ax_s.axvspan(100 * objective.target_low, 100 * objective.target_high, color="tab:orange", alpha=0.2,
+                     label="target band")
+    best = history["best_feasible"]
+    if best is not None:
+        ax_s.axvline(100 * best["sparsity"], color="tab:green", ls="--", label="best feasible")
+    ax_s.set(xlabel="sparsity (%)", ylabel="stable fraction of the search episodes",
+             title="every controller evaluated")
+    ax_s.legend(loc="lower left")
+    fig.tight_layout()
+    atomic_savefig(fig, path)
+    plt.close(fig)
+
+
+def run_experiment(args, objective: Objective, initial_c, name: str, problem: Problem | None = None,
+                   extra: dict | None = None) -> dict[str, Any]:
+    """Search, verify, save; returns (and writes) ``results.json``. ``initial_c(problem)``: CMA's start."""
+    t_start = time.perf_counter()
+    out = ensure_out_dir(args.out)
+    config = search_config(args)
+    problem = build_problem(args) if problem is None else problem
+    groups, space = problem.groups, problem.space
+    try:
+        c0 = initial_c(problem)
+        keys, certification = certified_starts(problem, args.seed, 0, config.episodes,
+                                               CANDIDATE_FACTOR * config.episodes)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from e
+    evaluate = make_evaluator(problem.params, problem.v_variables, keys, problem.setup)
+    try:
+        history = run_cmaes(evaluate, space, objective, config, args.seed, c0, checkpoint_dir=out / "search",
+                            resume=args.resume, progress=not args.no_progress)
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"error: {e}") from e
+
+    best = history["best_feasible"]
+    found = best is not None
+    chosen = best if found else history["best"]
+    c = np.asarray(chosen["c"], np.float32)
+    verify_keys = episode_keys(args.seed, 1, args.verify_episodes)
+    verified = evaluate_coefficients(np.stack([np.zeros_like(c), c]), problem.params, problem.v_variables,
+                                     verify_keys, problem.setup)
+    verified = jax.tree.map(np.asarray, verified)
+    dense_m, pruned_m = _aggregate(verified, 0), _aggregate(verified, 1)
+    controller_total, controller_sparse = controller_sparsity(groups, c, args.controller)
+    small, widths = compact(groups, problem.params, c)
+    model_dir = save_compacted(out / "pruned_model", small, PruningPlan(groups, tuple(float(x) for x in c)))
+
+    result = {
+        "experiment": name,
+        "seed": args.seed,
+        "controller": args.controller,
+        "checkpoint": str(problem.checkpoint),
+        **(extra or {}),
+        **({"target": [objective.target_low, objective.target_high],
+            "in_target": bool(objective.gap(chosen["sparsity"]) <= 0)} if objective.kind == TARGET else {}),
+        "found": found,
+        "sparsity": float(chosen["sparsity"]),
+        "removed_params": int(removed_params(groups, c)),
+        "total_params": groups.total_params,
+        "controller_params": controller_total,
+        "controller_sparsity": controller_sparse,
+        "coefficients": {g.name: float(c[i]) for i, g in enumerate(groups)},
+        "searched_groups": list(space.names),
+        "stable_in_search": bool(chosen["metrics"]["all_stable"]),
+        "search_metrics": chosen["metrics"],
+        "verification": {"episodes": args.verify_episodes, "seed_stream": 1, "dense": dense_m, "pruned": pruned_m},
+        "stable": bool(pruned_m["all_stable"]),
+        "return_mean": pruned_m["return_mean"],
+        "dense_return_mean": dense_m["return_mean"],
+        "certified_starts": certification,
+        "search": {**dataclasses.asdict(config), "evaluations": len(history["evaluated"]["sparsity"]),
+                   "generations_done": history["generations_done"],
+                   "generation_wall_s": [r["wall_s"] for r in history["rows"]]},
+        "module_widths": widths,
+        "pruned_model": str(model_dir),
+        "wall_s": round(time.perf_counter() - t_start, 1),
+    }
+    atomic_write_json(out / "results.json", result)
+    _plot_progress(out / "search_progress.png", history, objective)
+    plot_v_traces(out / "lyapunov_dense_vs_pruned.png",
+                  {"dense": {"v": verified["v"][0], "angle": verified["angle"][0]},
+                   f"pruned {100 * result['sparsity']:.1f} %": {"v": verified["v"][1], "angle": verified["angle"][1]}},
+                  {"dense": "tab:blue", f"pruned {100 * result['sparsity']:.1f} %": "tab:orange"},
+                  f"V on {args.verify_episodes} verification episodes ({args.controller})")
+    return result
+
+
+def print_summary(result: dict) -> None:
+    v = result["verification"]
+    print(f"{'controller':<10} {'sparsity':>9} {'ctrl sparsity':>13} {'stable (verify)':>15} {'violations':>10} "
+          f"{'return':>7}")
+    for label, m, s, cs in (("dense", v["dense"], 0.0, 0.0),
+                            ("pruned", v["pruned"], result["sparsity"], result["controller_sparsity"])):
+        print(f"{label:<10} {100 * s:>8.2f}% {100 * cs:>12.2f}% {m['stable_fraction']:>15.2f} "
+              f"{m['violations']:>10} {m['return_mean']:>7.1f}")
+    nonzero = {k: round(c, 3) for k, c in result["coefficients"].items() if c > 0}
+    print("coefficients:", nonzero or "none")
+    print("feasible controller found in the search:", "yes" if result["found"] else "NO")
+

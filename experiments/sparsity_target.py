@@ -1,0 +1,54 @@
+"""Experiment I (COM-PACT, Sec. "Experiments"): a stable pruned controller with sparsity in a target band.
+
+    python -m experiments.sparsity_target --out runs/sparsity_target [--target 0.10 --tolerance 0.01] [--seed 0]
+
+The paper's target is ρ = 10 % with tolerance +1 %: the sparsity (removed / all 1,548,360 TOLD parameters) must
+land in [10 %, 11 %] while V decreases monotonically to ≈ 0 in every episode; among such controllers the search
+prefers the best return. CMA-ES starts from the uniform coefficient that reaches the band's middle on the searched
+groups. A band that the searched groups cannot reach is refused before the search.
+
+Outputs as every coefficient search (``experiments.coefficient_search``): ``results.json``, ``search/``
+(resumable), ``search_progress.png``, ``lyapunov_dense_vs_pruned.png`` and ``pruned_model/``.
+``results.json`` adds ``target`` and ``in_target`` to the shared fields (``found``, ``sparsity``,
+``controller_sparsity``, ``coefficients``, ``stable``, ``verification``, ...). Exits with status 1 when the search
+found no feasible controller (the best one it saw is still verified, saved and reported).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+from compact_jax.search.objective import Objective
+from experiments.coefficient_search import add_search_args, print_summary, run_experiment, uniform_coefficients
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.sparsity_target", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--target", type=float, default=0.10, help="target sparsity ρ as a fraction (default 0.10)")
+    p.add_argument("--tolerance", type=float, default=0.01,
+                   help="the band is [target, target + tolerance] (default 0.01: [10 %%, 11 %%])")
+    add_search_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = build_parser().parse_args(argv)
+    low, high = args.target, args.target + args.tolerance
+    if not (math.isfinite(low) and math.isfinite(high) and 0.0 < low < high < 1.0):
+        raise SystemExit(f"error: the band [{low}, {high}] from --target/--tolerance must satisfy 0 < low < high < 1")
+    objective = Objective.sparsity_target(low, high)
+    result = run_experiment(args, objective, lambda problem: uniform_coefficients(problem, (low + high) / 2),
+                            "sparsity_target")
+    print_summary(result)
+    print(f"target band [{100 * low:.1f} %, {100 * high:.1f} %]: sparsity {100 * result['sparsity']:.2f} % "
+          f"{'inside' if result['in_target'] else 'OUTSIDE'}")
+    if not result["found"]:
+        raise SystemExit(1)
+    return result
+
+
+if __name__ == "__main__":
+    sys.exit(main() and 0)

@@ -1,0 +1,128 @@
+"""Experiment II (COM-PACT, Sec. "Experiments"): the largest sparsity at which the closed loop stays stable.
+
+    python -m experiments.stability_boundary --out runs/stability_boundary [--seed 0] [--preset cpu|gpu]
+
+No sparsity constraint: CMA-ES maximises the sparsity (removed / all 1,548,360 TOLD parameters) of controllers
+whose V decreases monotonically to ≈ 0 in every search episode, starting from ``--initial-coefficient`` on every
+searched group. Before the search, a uniform sweep — the same coefficient on every searched group at each
+``--sweep`` sparsity, like the paper's Table 3 — is scored on the verification starts, so the searched
+(non-uniform) boundary can be read against the uniform one.
+
+Outputs as every coefficient search (``experiments.coefficient_search``): ``results.json``, ``search/``
+(resumable), ``search_progress.png``, ``lyapunov_dense_vs_pruned.png`` and ``pruned_model/``; plus
+``uniform_sweep.png``. ``results.json`` adds ``max_stable_sparsity`` (the verified-stable searched controller's
+sparsity, else null), ``uniform_sweep`` (per sparsity: coefficient, stable fraction, violations, return) and
+``uniform_max_stable_sparsity``. Exits with status 1 when the search found no feasible controller.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from compact_jax.io import atomic_savefig, atomic_write_json
+from compact_jax.lyapunov.metrics import to_python
+from compact_jax.search.evaluate import evaluate_coefficients
+from compact_jax.search.objective import Objective
+from compact_jax.search.problem import episode_keys
+from experiments.coefficient_search import (add_search_args, build_problem, print_summary, run_experiment,
+                                            search_config, uniform_coefficients)
+
+
+def _fractions(text: str) -> list[float]:
+    try:
+        values = [float(v) / 100.0 for v in text.split(",") if v.strip()]
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--sweep takes comma-separated percentages, got {text!r}") from e
+    if not values or not all(0.0 <= v < 1.0 for v in values):
+        raise argparse.ArgumentTypeError(f"--sweep percentages must be in [0, 100), got {text!r}")
+    return values
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.stability_boundary", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--initial-coefficient", type=float, default=0.02,
+                   help="CMA-ES's starting coefficient on every searched group (default 0.02)")
+    p.add_argument("--sweep", type=_fractions, default=_fractions("0,1,2,3,4,6,8,10"),
+                   help="sparsities (%%, comma-separated) of the uniform sweep (default 0,1,2,3,4,6,8,10)")
+    add_search_args(p)
+    return p
+
+
+def uniform_sweep(args, problem) -> list[dict]:
+    """Score the uniform coefficient of each sweep sparsity on the verification starts (one vmapped call)."""
+    rows, cs = [], []
+    for target in args.sweep:
+        try:
+            sub = uniform_coefficients(problem, target)
+        except ValueError as e:
+            print(f"sweep: skipping {100 * target:.1f} %: {e}")
+            continue
+        c = np.zeros(len(problem.groups), np.float32)
+        c[list(problem.space.searched)] = sub
+        cs.append(c)
+        rows.append({"target": target, "coefficient": float(sub.max())})
+    if not cs:
+        return []
+    out = evaluate_coefficients(np.stack(cs), problem.params, problem.v_variables,
+                                episode_keys(args.seed, 1, args.verify_episodes), problem.setup)
+    for i, row in enumerate(rows):
+        m = to_python({k: v[i] for k, v in out["aggregate"].items()})
+        row.update(sparsity=float(out["sparsity"][i]), stable_fraction=m["stable_fraction"],
+                   all_stable=m["all_stable"], violations=m["violations"], return_mean=m["return_mean"])
+    return rows
+
+
+def _plot_sweep(path, rows: list[dict], searched: float | None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s = [100 * r["sparsity"] for r in rows]
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    ax.plot(s, [r["return_mean"] for r in rows], "o-", label="return (uniform)")
+    ax.set(xlabel="sparsity (%)", ylabel="mean episode return", title="Uniform pruning sweep vs the searched boundary")
+    ax2 = ax.twinx()
+    ax2.plot(s, [r["stable_fraction"] for r in rows], "s--", color="tab:red", label="stable fraction (uniform)")
+    ax2.set(ylabel="stable fraction", ylim=(-0.05, 1.05))
+    if searched is not None:
+        ax.axvline(100 * searched, color="tab:green", ls=":", label="searched max stable sparsity")
+    fig.legend(loc="lower left")
+    fig.tight_layout()
+    atomic_savefig(fig, path)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = build_parser().parse_args(argv)
+    if not 0.0 <= args.initial_coefficient <= args.max_coefficient:
+        raise SystemExit(f"error: --initial-coefficient must be in [0, --max-coefficient {args.max_coefficient}], "
+                         f"got {args.initial_coefficient}")
+    search_config(args)  # refuse bad search flags before the sweep runs
+    problem = build_problem(args)
+    sweep = uniform_sweep(args, problem)
+    result = run_experiment(args, Objective.max_sparsity(),
+                            lambda pb: np.full(pb.space.dim, args.initial_coefficient, np.float32),
+                            "stability_boundary", problem=problem)
+    stable_sweep = [r["sparsity"] for r in sweep if r["all_stable"]]
+    result.update(max_stable_sparsity=result["sparsity"] if (result["found"] and result["stable"]) else None,
+                  uniform_sweep=sweep, uniform_max_stable_sparsity=max(stable_sweep) if stable_sweep else None)
+    atomic_write_json(Path(args.out) / "results.json", result)
+    _plot_sweep(Path(args.out) / "uniform_sweep.png", sweep, result["max_stable_sparsity"])
+    print(f"{'uniform sparsity':>16} {'stable':>7} {'violations':>10} {'return':>7}")
+    for r in sweep:
+        print(f"{100 * r['sparsity']:>15.2f}% {r['stable_fraction']:>7.2f} {r['violations']:>10} "
+              f"{r['return_mean']:>7.1f}")
+    print_summary(result)
+    if not result["found"]:
+        raise SystemExit(1)
+    return result
+
+
+if __name__ == "__main__":
+    sys.exit(main() and 0)

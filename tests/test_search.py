@@ -1,0 +1,154 @@
+"""The coefficient search: search space, objective, the CMA-ES loop (resume, bad checkpoints) and the two
+experiments end to end on the shipped agent and its V."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from compact_jax.pruning import COUPLING, find_groups, load_compacted
+from compact_jax.search.cmaes import CHECKPOINT_FILE, SearchConfig, run_cmaes
+from compact_jax.search.closed_loop import told_closed_loop_fn, told_example_inputs
+from compact_jax.search.objective import Objective
+from compact_jax.search.problem import controller_sparsity, searched_groups
+from compact_jax.search.space import SearchSpace
+from compact_jax.tdmpc.config import TDMPCConfig
+from compact_jax.tdmpc.model import TOLD, count_params, init_params
+from experiments import sparsity_target, stability_boundary
+
+CFG = TDMPCConfig.tiny().model
+
+
+@pytest.fixture(scope="module")
+def groups():
+    params = init_params(CFG, jax.random.key(0))
+    return find_groups(told_closed_loop_fn(TOLD(CFG)), params, *told_example_inputs(CFG))
+
+
+def test_space_maps_samples_into_bounds_and_leaves_other_groups_at_zero(groups):
+    space = SearchSpace.of(groups, max_coefficient=0.9)
+    assert all(groups[i].kind != COUPLING for i in space.searched)
+    x = jax.random.normal(jax.random.key(1), (64, space.dim)) * 5
+    c = np.asarray(space.coefficients(x))
+    assert c.shape == (64, len(groups)) and c.min() >= 0 and c.max() <= 0.9
+    others = [i for i in range(len(groups)) if i not in space.searched]
+    assert others and np.all(c[:, others] == 0)
+    target = np.linspace(0, 0.9, space.dim)
+    np.testing.assert_allclose(np.asarray(space.coefficients(space.sample_for(target)))[list(space.searched)],
+                               target, atol=1e-5)
+    with pytest.raises(ValueError, match="last axis"):
+        space.coefficients(jnp.zeros((3, space.dim + 1)))
+    with pytest.raises(ValueError, match="coefficients in"):
+        space.sample_for(np.full(space.dim, np.nan))
+
+
+def test_policy_mode_searches_only_what_the_policy_reads(groups):
+    names = searched_groups(groups, "policy")
+    assert names and all(set(groups[n].components) <= {"encoder", "pi"} for n in names)
+    assert len(searched_groups(groups, "plan")) > len(names)
+    c = np.zeros(len(groups), np.float32)
+    c[groups.index("dynamics/Dense_0")] = 0.5  # a group the policy does not read
+    total, frac = controller_sparsity(groups, c, "policy")
+    assert total > 0 and frac == 0.0
+    with pytest.raises(ValueError, match="unknown controller mode"):
+        searched_groups(groups, "mpc")
+
+
+def _metrics(stable_fraction, ret=800.0, final_v=0.0, rise=0.0):
+    sf = jnp.asarray(stable_fraction, jnp.float32)
+    return {"stable_fraction": sf, "all_stable": sf >= 1.0, "final_v_mean": jnp.full_like(sf, final_v),
+            "sum_increase": jnp.full_like(sf, rise), "return_mean": jnp.full_like(sf, ret)}
+
+
+def test_objectives_rank_stability_first():
+    target = Objective.sparsity_target(0.10, 0.11)
+    s = jnp.asarray([0.105, 0.105, 0.20])
+    m = _metrics([1.0, 2 / 3, 1.0])
+    f = np.asarray(target.fitness(s, m))
+    assert f[0] < f[1] and f[0] < f[2]  # stable in band beats unstable in band and stable off band
+    assert np.asarray(target.feasible(s, m)).tolist() == [True, False, False]
+    boundary = Objective.max_sparsity()
+    s = jnp.asarray([0.05, 0.30, 0.60])
+    f = np.asarray(boundary.fitness(s, _metrics([1.0, 1.0, 0.0], final_v=0.0)))
+    assert f[1] < f[0] < f[2]  # more sparsity is better, but never at the price of stability
+    with pytest.raises(ValueError, match="band"):
+        Objective.sparsity_target(0.2, 0.1)
+
+
+def _quadratic_evaluator(space, groups):
+    """A cheap real evaluator for the CMA loop: sparsity = mean c, stable below c = 0.5, return falls with c."""
+
+    def evaluate(x):
+        c = space.coefficients(x)
+        s = jnp.mean(c[:, jnp.asarray(space.searched)], axis=1)
+        stable = jnp.where(jnp.max(c, axis=1) < 0.5, 1.0, 0.0)
+        return {"c": c, "sparsity": s, "aggregate": {**_metrics(stable), "return_mean": 1000.0 * (1.0 - s)}}
+
+    return evaluate
+
+
+def test_search_resumes_exactly_and_refuses_bad_checkpoints(groups, tmp_path):
+    space = SearchSpace.of(groups)
+    evaluate = _quadratic_evaluator(space, groups)
+    objective = Objective.max_sparsity()
+    c0 = np.full(space.dim, 0.1)
+    full = run_cmaes(evaluate, space, objective, SearchConfig(population=8, generations=6), 3, c0,
+                     checkpoint_dir=tmp_path / "a", progress=False)
+    run_cmaes(evaluate, space, objective, SearchConfig(population=8, generations=3), 3, c0,
+              checkpoint_dir=tmp_path / "b", progress=False)
+    with pytest.raises(ValueError, match="other settings"):  # a resumed run must keep its settings
+        run_cmaes(evaluate, space, objective, SearchConfig(population=8, generations=6), 4, c0,
+                  checkpoint_dir=tmp_path / "b", resume=True, progress=False)
+    resumed_dir = tmp_path / "c"  # a run stopped after 3 generations, resumed (extended) to 6
+    run_cmaes(evaluate, space, objective, SearchConfig(population=8, generations=3), 3, c0,
+              checkpoint_dir=resumed_dir, progress=False)
+    resumed = run_cmaes(evaluate, space, objective, SearchConfig(population=8, generations=6), 3, c0,
+                        checkpoint_dir=resumed_dir, resume=True, progress=False)
+    assert resumed["generations_done"] == 6
+    strip = lambda h: [{k: v for k, v in r.items() if k != "wall_s"} for r in h["rows"]]  # noqa: E731
+    assert strip(resumed) == strip(full) and resumed["best_feasible"] == full["best_feasible"]
+    assert full["best_feasible"] is not None and max(full["best_feasible"]["c"]) < 0.5
+    assert full["rows"][-1]["best_feasible_sparsity"] > 0.1  # it climbed from the start toward the boundary
+
+    (resumed_dir / CHECKPOINT_FILE).write_bytes(b"\x00garbage")
+    with pytest.raises(ValueError, match="corrupt"):
+        run_cmaes(evaluate, space, objective, SearchConfig(population=8, generations=6), 3, c0,
+                  checkpoint_dir=resumed_dir, resume=True, progress=False)
+    with pytest.raises(FileNotFoundError, match="no search checkpoint"):
+        run_cmaes(evaluate, space, objective, SearchConfig(population=8, generations=6), 3, c0,
+                  checkpoint_dir=tmp_path / "none", resume=True, progress=False)
+
+
+def test_experiments_refuse_bad_input(tmp_path):
+    with pytest.raises(SystemExit, match="band"):
+        sparsity_target.main(["--out", str(tmp_path / "a"), "--target", "nan"])
+    with pytest.raises(SystemExit, match="out of reach|above --max-coefficient"):
+        sparsity_target.main(["--out", str(tmp_path / "b"), "--target", "0.9", "--preset", "tiny"])
+    with pytest.raises(SystemExit, match="no TD-MPC checkpoint"):
+        stability_boundary.main(["--out", str(tmp_path / "c"), "--checkpoint", str(tmp_path / "missing")])
+    with pytest.raises(SystemExit):
+        stability_boundary.main(["--out", str(tmp_path / "d"), "--sweep", "5,abc"])
+    with pytest.raises(SystemExit, match="population"):
+        stability_boundary.main(["--out", str(tmp_path / "e"), "--population", "2"])
+
+
+@pytest.mark.slow
+def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys):
+    out = tmp_path / "boundary"
+    argv = ["--out", str(out), "--preset", "tiny", "--verify-episodes", "2", "--sweep", "0,2", "--no-progress"]
+    result = stability_boundary.main(argv)
+    written = json.loads((out / "results.json").read_text())
+    assert written["experiment"] == "stability_boundary" and written["found"]
+    assert written["stable_in_search"] and 0 < written["sparsity"] < 0.2
+    assert written["verification"]["dense"]["stable_fraction"] >= 0.5
+    assert [r["target"] for r in written["uniform_sweep"]] == [0.0, 0.02]
+    for name in ("search_progress.png", "lyapunov_dense_vs_pruned.png", "uniform_sweep.png"):
+        assert (out / name).stat().st_size > 0
+    small, plan = load_compacted(out / "pruned_model")
+    assert count_params(small) == written["total_params"] - written["removed_params"]
+    assert list(plan.coefficients) == pytest.approx(list(written["coefficients"].values()))
+    assert "feasible controller found in the search: yes" in capsys.readouterr().out
+    again = stability_boundary.main(argv + ["--resume"])  # nothing left to search: the same answer
+    assert again["coefficients"] == result["coefficients"]
