@@ -123,7 +123,7 @@ def bench_collect(cfg: TDMPCConfig, params, env, num_envs: list[int], label: str
 
 
 def bench_update(cfg: TDMPCConfig, env, num_updates: int, repeats: int, rng: np.random.Generator) -> dict:
-    length, (h, w, c) = env.episode_length, cfg.model.obs_shape
+    length, (h, w, _) = env.episode_length, cfg.model.obs_shape
     episodes = 8
     buf = create_buffer(episodes * length, length, cfg.model.obs_shape, cfg.model.action_dim, cfg.planner.horizon)
     frames = jnp.asarray(rng.integers(0, 256, (episodes, length + 3, h, w, 3), dtype=np.uint8))

@@ -3,7 +3,12 @@
 Pipeline: load the dense agent and its V (``compact_jax.search.problem``), pick ``--episodes`` fixed starts on
 which V certifies the dense loop, run evosax CMA-ES over the coefficients of the searched groups (one vmapped
 closed-loop evaluation per generation, ``compact_jax.search.cmaes``), then *verify* the best feasible controller
-on ``--verify-episodes`` fresh starts next to the dense one, compact it physically and save it.
+(each generation's best feasible one, re-judged on ``--select-episodes`` fresh starts, the best of those that
+stay stable wherever V certifies the dense loop) on ``--verify-episodes`` other fresh starts next to the dense
+one, compact it physically and save it. ``stable`` in
+``results.json`` means: stable (V decreasing monotonically to ≈ 0, no violation) in every verification episode in
+which V certifies the dense controller (``verification.dense_certified_episodes``); ``stable_all_episodes`` asks
+it of every episode.
 
 Writes into ``--out``: ``results.json``, ``search/`` (the resumable checkpoint and ``history.json``),
 ``search_progress.png`` (convergence; every controller evaluated: sparsity against stable fraction),
@@ -62,8 +67,12 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--generations", type=int, default=None, help="CMA-ES generations (overrides preset)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per controller in the search (overrides)")
     p.add_argument("--std-init", type=float, default=None, help="CMA-ES initial step size in sample units")
+    p.add_argument("--select-episodes", type=int, default=10,
+                   help="fresh episodes on which each generation's best feasible controller is re-judged to pick "
+                        "the result (default 10)")
     p.add_argument("--verify-episodes", type=int, default=20,
-                   help="fresh episodes on which the best controller and the dense one are compared (default 20)")
+                   help="other fresh episodes on which the picked controller and the dense one are compared "
+                        "(default 20)")
     p.add_argument("--max-coefficient", type=float, default=0.95,
                    help="largest coefficient of a searched group (default 0.95; 1 would cut all but one unit)")
     p.add_argument("--importance", choices=("l2", "l1"), default="l2",
@@ -82,14 +91,30 @@ def search_config(args) -> SearchConfig:
 
 
 def build_problem(args) -> Problem:
-    if args.verify_episodes < 1:
-        raise SystemExit(f"error: --verify-episodes must be >= 1, got {args.verify_episodes}")
+    if args.verify_episodes < 1 or args.select_episodes < 1:
+        raise SystemExit(f"error: --select-episodes and --verify-episodes must be >= 1, got {args.select_episodes}, "
+                         f"{args.verify_episodes}")
     planner = PlannerConfig.light() if (args.controller == "plan" and args.planner == "light") else None
     try:
         return load_problem(args.checkpoint, args.lyapunov, args.controller, args.importance,
                             args.max_coefficient, planner)
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"error: {e}") from e
+
+
+def _judge(problem: Problem, cs, keys) -> dict:
+    """The dense controller and those pruned with each of ``cs`` on ``keys``: per pruned controller, the fraction of
+    the episodes where V certifies the dense loop on which it is stable too, and its mean return; ``raw`` outputs
+    (row 0 dense)."""
+    c = np.stack([np.zeros(len(problem.groups), np.float32)] + [np.asarray(ci, np.float32) for ci in cs])
+    out = jax.tree.map(np.asarray, evaluate_coefficients(c, problem.params, problem.v_variables, keys,
+                                                         problem.setup))
+    stable = out["per_episode"]["stable"].astype(bool)
+    certified = stable[0]
+    on_certified = stable[1:, certified].mean(axis=1) if certified.any() else np.full(len(cs), np.nan)
+    return {"stable_on_certified": np.nan_to_num(on_certified, nan=0.0),
+            "pruned_stable_on_dense_certified": on_certified,
+            "return_mean": out["aggregate"]["return_mean"][1:], "raw": out}
 
 
 def _aggregate(out: dict, i: int) -> dict:
@@ -147,15 +172,23 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"error: {e}") from e
 
-    best = history["best_feasible"]
-    found = best is not None
-    chosen = best if found else history["best"]
+    # The search saw few episodes: re-judge each generation's best feasible controller on fresh *selection* starts,
+    # keep the best of those stable wherever V certifies the dense loop, then report it on separate *verification*
+    # starts (three disjoint streams, so neither the choice nor the report reuses the episodes it was made on).
+    candidates = history["candidates"] or [history["best"]]
+    selection = _judge(problem, [r["c"] for r in candidates], episode_keys(args.seed, 1, args.select_episodes))
+    ok = selection["stable_on_certified"] >= 1.0
+    s_sel = np.asarray([r["sparsity"] for r in candidates], np.float32)
+    score = np.asarray(objective.score(s_sel, {"return_mean": selection["return_mean"]}))
+    found = bool(history["candidates"]) and bool(ok.any())
+    pick = int(np.argmin(np.where(ok, score, np.inf))) if found else int(
+        np.lexsort((score, -selection["stable_on_certified"]))[0])
+    chosen = candidates[pick]
     c = np.asarray(chosen["c"], np.float32)
-    verify_keys = episode_keys(args.seed, 1, args.verify_episodes)
-    verified = evaluate_coefficients(np.stack([np.zeros_like(c), c]), problem.params, problem.v_variables,
-                                     verify_keys, problem.setup)
-    verified = jax.tree.map(np.asarray, verified)
+    verify = _judge(problem, [c], episode_keys(args.seed, 2, args.verify_episodes))
+    verified, kept = verify["raw"], verify["pruned_stable_on_dense_certified"][0]
     dense_m, pruned_m = _aggregate(verified, 0), _aggregate(verified, 1)
+    dense_certified = int(np.asarray(verified["per_episode"]["stable"][0]).sum())
     controller_total, controller_sparse = controller_sparsity(groups, c, args.controller)
     small, widths = compact(groups, problem.params, c)
     model_dir = save_compacted(out / "pruned_model", small, PruningPlan(groups, tuple(float(x) for x in c)))
@@ -178,8 +211,15 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
         "searched_groups": list(space.names),
         "stable_in_search": bool(chosen["metrics"]["all_stable"]),
         "search_metrics": chosen["metrics"],
-        "verification": {"episodes": args.verify_episodes, "seed_stream": 1, "dense": dense_m, "pruned": pruned_m},
-        "stable": bool(pruned_m["all_stable"]),
+        "selection": {"episodes": args.select_episodes, "seed_stream": 1, "candidates": len(candidates),
+                      "candidates_stable": int(ok.sum()), "picked_generation": chosen["generation"],
+                      "stable_on_certified": selection["stable_on_certified"].round(4).tolist(),
+                      "sparsity": s_sel.round(6).tolist()},
+        "verification": {"episodes": args.verify_episodes, "seed_stream": 2, "dense": dense_m, "pruned": pruned_m,
+                         "dense_certified_episodes": dense_certified,
+                         "pruned_stable_on_certified": None if np.isnan(kept) else float(kept)},
+        "stable": bool(kept >= 1.0),
+        "stable_all_episodes": bool(pruned_m["all_stable"]),
         "return_mean": pruned_m["return_mean"],
         "dense_return_mean": dense_m["return_mean"],
         "certified_starts": certification,
@@ -208,7 +248,9 @@ def print_summary(result: dict) -> None:
                             ("pruned", v["pruned"], result["sparsity"], result["controller_sparsity"])):
         print(f"{label:<10} {100 * s:>8.2f}% {100 * cs:>12.2f}% {m['stable_fraction']:>15.2f} "
               f"{m['violations']:>10} {m['return_mean']:>7.1f}")
+    print(f"pruned stable on {v['pruned_stable_on_certified']:.2f} of the {v['dense_certified_episodes']} "
+          f"verification episodes where V certifies the dense loop -> {'stable' if result['stable'] else 'NOT stable'}")
     nonzero = {k: round(c, 3) for k, c in result["coefficients"].items() if c > 0}
     print("coefficients:", nonzero or "none")
-    print("feasible controller found in the search:", "yes" if result["found"] else "NO")
+    print("found (feasible in the search and stable on the selection episodes):", "yes" if result["found"] else "NO")
 

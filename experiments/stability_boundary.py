@@ -69,7 +69,7 @@ def uniform_sweep(args, problem) -> list[dict]:
     if not cs:
         return []
     out = evaluate_coefficients(np.stack(cs), problem.params, problem.v_variables,
-                                episode_keys(args.seed, 1, args.verify_episodes), problem.setup)
+                                episode_keys(args.seed, 2, args.verify_episodes), problem.setup)
     for i, row in enumerate(rows):
         m = to_python({k: v[i] for k, v in out["aggregate"].items()})
         row.update(sparsity=float(out["sparsity"][i]), stable_fraction=m["stable_fraction"],

@@ -137,7 +137,8 @@ def test_experiments_refuse_bad_input(tmp_path):
 @pytest.mark.slow
 def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys):
     out = tmp_path / "boundary"
-    argv = ["--out", str(out), "--preset", "tiny", "--verify-episodes", "2", "--sweep", "0,2", "--no-progress"]
+    argv = ["--out", str(out), "--preset", "tiny", "--select-episodes", "2", "--verify-episodes", "2", "--sweep", "0,2",
+            "--no-progress"]
     result = stability_boundary.main(argv)
     written = json.loads((out / "results.json").read_text())
     assert written["experiment"] == "stability_boundary" and written["found"]
@@ -149,6 +150,6 @@ def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys):
     small, plan = load_compacted(out / "pruned_model")
     assert count_params(small) == written["total_params"] - written["removed_params"]
     assert list(plan.coefficients) == pytest.approx(list(written["coefficients"].values()))
-    assert "feasible controller found in the search: yes" in capsys.readouterr().out
+    assert "found (feasible in the search and stable on the selection episodes): yes" in capsys.readouterr().out
     again = stability_boundary.main(argv + ["--resume"])  # nothing left to search: the same answer
     assert again["coefficients"] == result["coefficients"]

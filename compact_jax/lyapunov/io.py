@@ -15,7 +15,6 @@ for a corrupt one, one of another kind, or one trained for another encoder.
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from compact_jax.io import read_metadata
 from compact_jax.lyapunov.model import LyapunovConfig, abstract_variables
 from compact_jax.tdmpc.checkpoint import _restore, _shapes, _write_checkpoint
 
@@ -75,26 +75,8 @@ def save_lyapunov(
 def read_lyapunov_metadata(path: str | os.PathLike) -> dict[str, Any]:
     """The metadata of a V checkpoint, validated, without loading arrays."""
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(
-            f"no Lyapunov function at {path}; train one with `python -m experiments.train_lyapunov`"
-        )
-    meta_file = path / _METADATA
-    if not path.is_dir() or not meta_file.is_file():
-        raise ValueError(f"{path} is not a Lyapunov checkpoint (a folder with {_METADATA})")
-    try:
-        metadata = json.loads(meta_file.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"Lyapunov checkpoint {path} is corrupt: unreadable {_METADATA} ({e})") from e
-    if not isinstance(metadata, dict) or metadata.get("format") != LYAPUNOV_FORMAT:
-        found = metadata.get("format") if isinstance(metadata, dict) else None
-        raise ValueError(f"{path} is not a {LYAPUNOV_FORMAT} checkpoint (format {found!r})")
-    if metadata.get("version") != FORMAT_VERSION:
-        raise ValueError(
-            f"Lyapunov checkpoint {path} has format version {metadata.get('version')!r}; this code reads "
-            f"{FORMAT_VERSION}"
-        )
-    return metadata
+    return read_metadata(path, _METADATA, LYAPUNOV_FORMAT, FORMAT_VERSION, "Lyapunov checkpoint",
+                         f"no Lyapunov function at {path}; train one with `python -m experiments.train_lyapunov`")
 
 
 def load_lyapunov(path: str | os.PathLike, ref_params=None) -> tuple[LyapunovConfig, dict, dict[str, Any]]:

@@ -135,7 +135,8 @@ def run_cmaes(
 
     ``initial_c``: the searched groups' coefficients at which CMA's mean starts (``space.dim`` values).
     History: ``settings``, ``generations_done``, per-generation ``rows``, every evaluated controller's
-    ``evaluated`` (sparsity, stable fraction, return), ``best_feasible`` (``None`` if none yet) and ``best``.
+    ``evaluated`` (sparsity, stable fraction, return), ``candidates`` (each generation's best feasible controller,
+    for a selection on fresh episodes), ``best_feasible`` (``None`` if none yet) and ``best`` (lowest fitness).
     """
     mean_x = jnp.asarray(space.sample_for(initial_c))
     settings = _settings(space, objective, config, seed, mean_x)
@@ -146,6 +147,7 @@ def run_cmaes(
     directory = Path(checkpoint_dir) if checkpoint_dir is not None else None
     state = es.init(k_init, mean_x, params)
     history: dict[str, Any] = {"settings": settings, "generations_done": 0, "rows": [], "best_feasible": None,
+                               "candidates": [],
                                "best": None, "evaluated": {"generation": [], "sparsity": [], "stable_fraction": [],
                                                            "return_mean": [], "feasible": []}}
     if resume:
@@ -173,6 +175,7 @@ def run_cmaes(
                 i = int(np.argmin(score))
                 record = _record(gen, i, x, out, fitness_np)
                 record["score"] = float(score[i])
+                history["candidates"].append(record)
                 if history["best_feasible"] is None or record["score"] < history["best_feasible"]["score"]:
                     history["best_feasible"] = record
             ev = history["evaluated"]

@@ -101,7 +101,7 @@ def controller_sparsity(groups: GroupSet, c, mode: str) -> tuple[int, float]:
 
 
 def episode_keys(seed: int, stream: int, episodes: int) -> jax.Array:
-    """Fixed episode keys: ``stream`` 0 for the search's episodes, 1 for the verification's (disjoint starts)."""
+    """Fixed episode keys of a ``stream``: 0 the search's, 1 the selection's, 2 the verification's (disjoint)."""
     return jax.random.split(jax.random.fold_in(jax.random.key(seed), stream), episodes)
 
 

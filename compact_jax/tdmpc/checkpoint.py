@@ -17,7 +17,6 @@ naming the problem for a corrupt one, one of another kind, or one whose architec
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import tempfile
@@ -31,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from compact_jax.io import atomic_write_json
+from compact_jax.io import atomic_write_json, read_metadata
 from compact_jax.tdmpc.config import ModelConfig, TDMPCConfig
 from compact_jax.tdmpc.model import abstract_params, count_params
 
@@ -185,25 +184,7 @@ def _write_checkpoint(path: Path, metadata: dict[str, Any], trees: dict[str, Any
 
 
 def _read_metadata(path: Path, kind: str) -> dict[str, Any]:
-    if not path.exists():
-        raise FileNotFoundError(f"no TD-MPC checkpoint at {path}")
-    if not path.is_dir():
-        raise ValueError(f"{path} is not a TD-MPC checkpoint (a checkpoint is a directory)")
-    meta_file = path / _METADATA
-    if not meta_file.is_file():
-        raise ValueError(f"{path} is not a TD-MPC checkpoint: it has no {_METADATA}")
-    try:
-        metadata = json.loads(meta_file.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"checkpoint {path} is corrupt: unreadable {_METADATA} ({e})") from e
-    if not isinstance(metadata, dict) or metadata.get("format") != kind:
-        found = metadata.get("format") if isinstance(metadata, dict) else None
-        raise ValueError(f"{path} is not a {kind} checkpoint (format {found!r})")
-    if metadata.get("version") != FORMAT_VERSION:
-        raise ValueError(
-            f"checkpoint {path} has format version {metadata.get('version')!r}; this code reads {FORMAT_VERSION}"
-        )
-    return metadata
+    return read_metadata(path, _METADATA, kind, FORMAT_VERSION, "TD-MPC checkpoint", f"no TD-MPC checkpoint at {path}")
 
 
 def _config(metadata: dict[str, Any], path: Path) -> TDMPCConfig:
