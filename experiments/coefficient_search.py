@@ -217,7 +217,8 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
                       "sparsity": s_sel.round(6).tolist()},
         "verification": {"episodes": args.verify_episodes, "seed_stream": 2, "dense": dense_m, "pruned": pruned_m,
                          "dense_certified_episodes": dense_certified,
-                         "pruned_stable_on_certified": None if np.isnan(kept) else float(kept)},
+                         "pruned_stable_on_certified": None if np.isnan(kept) else float(kept),
+                         "no_worse_than_dense": bool(pruned_m["stable_fraction"] >= dense_m["stable_fraction"])},
         "stable": bool(kept >= 1.0),
         "stable_all_episodes": bool(pruned_m["all_stable"]),
         "return_mean": pruned_m["return_mean"],
@@ -249,7 +250,8 @@ def print_summary(result: dict) -> None:
         print(f"{label:<10} {100 * s:>8.2f}% {100 * cs:>12.2f}% {m['stable_fraction']:>15.2f} "
               f"{m['violations']:>10} {m['return_mean']:>7.1f}")
     print(f"pruned stable on {v['pruned_stable_on_certified']:.2f} of the {v['dense_certified_episodes']} "
-          f"verification episodes where V certifies the dense loop -> {'stable' if result['stable'] else 'NOT stable'}")
+          f"verification episodes where V certifies the dense loop -> {'stable' if result['stable'] else 'NOT stable'}"
+          f"; stable fraction {'>=' if v['no_worse_than_dense'] else '<'} the dense one's")
     nonzero = {k: round(c, 3) for k, c in result["coefficients"].items() if c > 0}
     print("coefficients:", nonzero or "none")
     print("found (feasible in the search and stable on the selection episodes):", "yes" if result["found"] else "NO")

@@ -1,0 +1,69 @@
+"""Throughput of the coefficient search: whole CMA-ES generations on the shipped agent and its V.
+
+    python -m benchmarks.search_throughput [--population 8 32 64] [--episodes 3] [--generations 3]
+                                           [--controller policy] [--out benchmarks/results]
+
+Each generation is what ``experiments.stability_boundary`` runs: evosax CMA-ES ``ask``, the population's masked
+params (``compact_jax.pruning.masked_params``), ``P × K`` closed-loop episodes of 125 steps (MJX physics + 28×28
+ray-cast frame + controller + dense reference encoder + V), the Lyapunov metrics and ``tell``; timed from the
+search's own per-generation wall clock. The first generation includes compilation and is reported apart.
+Writes ``search_throughput_<platform>.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+
+import jax
+import numpy as np
+
+from compact_jax.io import atomic_write_json, ensure_out_dir
+from compact_jax.search.cmaes import SearchConfig, run_cmaes
+from compact_jax.search.evaluate import make_evaluator
+from compact_jax.search.objective import Objective
+from compact_jax.search.problem import MODE_COMPONENTS, episode_keys, load_problem
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--population", type=int, nargs="+", default=[8, 32, 64], help="population sizes P to time")
+    p.add_argument("--episodes", type=int, default=3, help="episodes K per controller (default 3, the cpu preset)")
+    p.add_argument("--generations", type=int, default=3, help="generations per P (the first one compiles)")
+    p.add_argument("--controller", choices=sorted(MODE_COMPONENTS), default="policy", help="controller mode")
+    p.add_argument("--checkpoint", default=None, help="agent checkpoint (default: the shipped agent)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed")
+    p.add_argument("--out", default="benchmarks/results", help="folder for search_throughput_<platform>.json")
+    args = p.parse_args(argv)
+    if args.generations < 2:
+        raise SystemExit("error: --generations must be >= 2 (the first one compiles)")
+
+    problem = load_problem(args.checkpoint, mode=args.controller)
+    keys = episode_keys(args.seed, 0, args.episodes)
+    evaluate = make_evaluator(problem.params, problem.v_variables, keys, problem.setup)
+    rows = []
+    for n in args.population:
+        config = SearchConfig(population=n, generations=args.generations, episodes=args.episodes)
+        history = run_cmaes(evaluate, problem.space, Objective.max_sparsity(), config, args.seed,
+                            np.full(problem.space.dim, 0.02), progress=False)
+        walls = [r["wall_s"] for r in history["rows"]]
+        gen_s = float(np.median(walls[1:]))
+        rows.append({"population": n, "episodes": args.episodes, "first_generation_s": walls[0],
+                     "generation_s_median": round(gen_s, 3), "controllers_per_s": round(n / gen_s, 2),
+                     "controller_steps_per_s": round(n * args.episodes * 125 / gen_s, 1)})
+    device = jax.devices()[0]
+    result = {"benchmark": "search_throughput", "platform": device.platform, "device": device.device_kind,
+              "cpu_count": os.cpu_count(), "machine": platform.machine(), "jax_version": jax.__version__,
+              "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
+              "controller": args.controller, "searched_groups": list(problem.space.names), "rows": rows}
+    path = atomic_write_json(ensure_out_dir(args.out) / f"search_throughput_{device.platform}.json", result)
+    print(f"{'P':>4} {'K':>3} {'1st gen (s)':>11} {'gen (s)':>8} {'controllers/s':>13} {'ctrl-steps/s':>13}")
+    for r in rows:
+        print(f"{r['population']:>4} {r['episodes']:>3} {r['first_generation_s']:>11.1f} "
+              f"{r['generation_s_median']:>8.2f} {r['controllers_per_s']:>13.1f} {r['controller_steps_per_s']:>13,.0f}")
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
