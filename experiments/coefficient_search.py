@@ -62,7 +62,7 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--planner", choices=("full", "light"), default="full",
                    help="with --controller plan: the agent's planner or PlannerConfig.light()")
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu",
-                   help="search size: cpu (population 32, 30 generations, 3 episodes), gpu (256, 40, 5) or tiny")
+                   help="search size: cpu (population 32, 20 generations, 3 episodes), gpu (256, 40, 5) or tiny")
     p.add_argument("--population", type=int, default=None, help="controllers per generation (overrides preset)")
     p.add_argument("--generations", type=int, default=None, help="CMA-ES generations (overrides preset)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per controller in the search (overrides)")
@@ -78,6 +78,14 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--importance", choices=("l2", "l1"), default="l2",
                    help="unit importance on the dense weights that orders pruning within a group (default l2)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def prepare_out(args) -> Path:
+    """``--out``, created; a path that cannot be a folder exits with a clear error."""
+    try:
+        return ensure_out_dir(args.out)
+    except OSError as e:
+        raise SystemExit(f"error: {e}") from e
 
 
 def search_config(args) -> SearchConfig:
@@ -155,7 +163,7 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
                    extra: dict | None = None) -> dict[str, Any]:
     """Search, verify, save; returns (and writes) ``results.json``. ``initial_c(problem)``: CMA's start."""
     t_start = time.perf_counter()
-    out = ensure_out_dir(args.out)
+    out = prepare_out(args)
     config = search_config(args)
     problem = build_problem(args) if problem is None else problem
     groups, space = problem.groups, problem.space

@@ -29,7 +29,7 @@ from compact_jax.search.evaluate import evaluate_coefficients
 from compact_jax.search.objective import Objective
 from compact_jax.search.problem import episode_keys
 from experiments.coefficient_search import (add_search_args, build_problem, print_summary, run_experiment,
-                                            search_config, uniform_coefficients)
+                                            prepare_out, search_config, uniform_coefficients)
 
 
 def _fractions(text: str) -> list[float]:
@@ -103,7 +103,8 @@ def main(argv: list[str] | None = None) -> dict:
     if not 0.0 <= args.initial_coefficient <= args.max_coefficient:
         raise SystemExit(f"error: --initial-coefficient must be in [0, --max-coefficient {args.max_coefficient}], "
                          f"got {args.initial_coefficient}")
-    search_config(args)  # refuse bad search flags before the sweep runs
+    prepare_out(args)  # refuse a bad --out and bad search flags before the sweep runs
+    search_config(args)
     problem = build_problem(args)
     sweep = uniform_sweep(args, problem)
     result = run_experiment(args, Objective.max_sparsity(),

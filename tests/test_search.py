@@ -130,6 +130,9 @@ def test_experiments_refuse_bad_input(tmp_path):
         stability_boundary.main(["--out", str(tmp_path / "c"), "--checkpoint", str(tmp_path / "missing")])
     with pytest.raises(SystemExit):
         stability_boundary.main(["--out", str(tmp_path / "d"), "--sweep", "5,abc"])
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(SystemExit, match="not a directory"):
+        stability_boundary.main(["--out", str(tmp_path / "file")])
     with pytest.raises(SystemExit, match="population"):
         stability_boundary.main(["--out", str(tmp_path / "e"), "--population", "2"])
 

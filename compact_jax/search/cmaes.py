@@ -41,7 +41,7 @@ class SearchConfig:
     0.5 c_max). ``episodes``: closed-loop episodes (fixed starts) per controller per generation."""
 
     population: int = 32
-    generations: int = 30
+    generations: int = 20
     std_init: float = 0.3
     episodes: int = 3
 
