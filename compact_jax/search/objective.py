@@ -5,8 +5,8 @@ metrics of its ``K`` closed-loop episodes (``compact_jax.lyapunov.metrics.aggreg
 
     instability = (1 − stable_fraction) + min(final_v_mean, 1) + min(sum_increase, 10) / 10
 
-zero exactly when every episode decreases V monotonically to ≈ 0 (``stable``) — the hard constraint — and graded
-otherwise so CMA-ES can climb back toward stability. ``performance = return_mean / 1000`` (the episode return's
+≈ 0 (below ≈ 0.02) when every episode decreases V monotonically to ≈ 0 (``stable``, the hard constraint, which
+``feasible`` checks exactly) and graded otherwise, so CMA-ES can climb back toward stability. ``performance = return_mean / 1000`` (the episode return's
 maximum is 1000).
 
 - ``Objective.sparsity_target(lo, hi)`` (Experiment I: s ∈ [lo, hi], stable, then the best return):
@@ -86,7 +86,7 @@ class Objective:
 
 
 def instability(metrics: dict):
-    """0 when every episode is stable; grows with unstable episodes, the final V and V's increases."""
+    """≈ 0 when every episode is stable; grows with unstable episodes, the final V and V's increases."""
     final_v = jnp.nan_to_num(metrics["final_v_mean"], nan=1.0, posinf=1.0)
     rise = jnp.nan_to_num(metrics["sum_increase"], nan=10.0, posinf=10.0)
     return (1.0 - metrics["stable_fraction"]) + jnp.minimum(final_v, 1.0) + jnp.minimum(rise, 10.0) / 10.0
