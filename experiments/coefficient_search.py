@@ -159,8 +159,8 @@ def _plot_progress(path: Path, history: dict, objective: Objective) -> None:
     plt.close(fig)
 
 
-def run_experiment(args, objective: Objective, initial_c, name: str, problem: Problem | None = None,
-                   extra: dict | None = None) -> dict[str, Any]:
+def run_experiment(args, objective: Objective, initial_c, name: str, problem: Problem | None = None
+                   ) -> dict[str, Any]:
     """Search, verify, save; returns (and writes) ``results.json``. ``initial_c(problem)``: CMA's start."""
     t_start = time.perf_counter()
     out = prepare_out(args)
@@ -206,7 +206,6 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
         "seed": args.seed,
         "controller": args.controller,
         "checkpoint": str(problem.checkpoint),
-        **(extra or {}),
         **({"target": [objective.target_low, objective.target_high],
             "in_target": bool(objective.gap(chosen["sparsity"]) <= 0)} if objective.kind == TARGET else {}),
         "found": found,
