@@ -28,7 +28,7 @@ import jax
 import numpy as np
 
 from compact_jax.io import atomic_savefig, atomic_write_json, ensure_out_dir
-from compact_jax.lyapunov.metrics import to_python
+from compact_jax.lyapunov.metrics import controller_entry
 from compact_jax.pruning import PruningPlan, coefficients_for_sparsity, compact, removed_params, save_compacted
 from compact_jax.search.cmaes import PRESETS, SearchConfig, run_cmaes
 from compact_jax.search.evaluate import evaluate_coefficients, make_evaluator
@@ -42,8 +42,9 @@ CANDIDATE_FACTOR = 4  # candidate starts per certified search episode
 
 
 def uniform_coefficients(problem: Problem, target: float) -> np.ndarray:
-    """The searched groups' smallest uniform coefficient reaching sparsity ``target`` (ValueError if it can't)."""
-    c = coefficients_for_sparsity(target, problem.groups, which=problem.space.names)[list(problem.space.searched)]
+    """Full coefficients: the searched groups' smallest uniform coefficient reaching sparsity ``target``, the other
+    groups 0 (ValueError if it can't)."""
+    c = coefficients_for_sparsity(target, problem.groups, which=problem.space.names)
     if c.max() > problem.space.max_coefficient:
         raise ValueError(f"sparsity {100 * target:.1f} % needs a coefficient {c.max():.3f} on the searched groups "
                          f"{list(problem.space.names)}, above --max-coefficient {problem.space.max_coefficient}")
@@ -125,10 +126,6 @@ def _judge(problem: Problem, cs, keys) -> dict:
             "return_mean": out["aggregate"]["return_mean"][1:], "raw": out}
 
 
-def _aggregate(out: dict, i: int) -> dict:
-    return to_python({k: v[i] for k, v in out["aggregate"].items()})
-
-
 def _plot_progress(path: Path, history: dict, objective: Objective) -> None:
     import matplotlib
 
@@ -195,7 +192,7 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
     c = np.asarray(chosen["c"], np.float32)
     verify = _judge(problem, [c], episode_keys(args.seed, 2, args.verify_episodes))
     verified, kept = verify["raw"], verify["pruned_stable_on_dense_certified"][0]
-    dense_m, pruned_m = _aggregate(verified, 0), _aggregate(verified, 1)
+    dense_m, pruned_m = controller_entry(verified["aggregate"], 0), controller_entry(verified["aggregate"], 1)
     dense_certified = int(np.asarray(verified["per_episode"]["stable"][0]).sum())
     controller_total, controller_sparse = controller_sparsity(groups, c, args.controller)
     small, widths = compact(groups, problem.params, c)

@@ -29,7 +29,7 @@ from compact_jax.io import atomic_write_json, ensure_out_dir
 from compact_jax.lyapunov.certificate import local_certificate
 from compact_jax.lyapunov.closed_loop import MODES, population_closed_loop_v
 from compact_jax.lyapunov.io import load_lyapunov, lyapunov_path
-from compact_jax.lyapunov.metrics import StabilityCriteria, stability_metrics, to_python
+from compact_jax.lyapunov.metrics import StabilityCriteria, controller_entry, stability_metrics, to_python
 from compact_jax.tdmpc.checkpoint import default_checkpoint_path, load_agent
 from experiments.plots import plot_v_traces
 from compact_jax.tdmpc.model import init_params
@@ -91,11 +91,11 @@ def main(argv: list[str] | None = None) -> dict:
         traces[name] = {"v": trace.v[i], "angle": trace.angle[i]}
         per_episode = {k: v[i] for k, v in metrics["per_episode"].items()}
         result[name] = {
-            **to_python({k: v[i] for k, v in metrics["aggregate"].items()}),
+            **controller_entry(metrics["aggregate"], i),
             "per_episode": to_python(per_episode),
             "v": to_python(trace.v[i]),
             "angle_deg": to_python(np.degrees(trace.angle[i])),
-            "certificate": {**to_python({k: v[i] for k, v in certificates.items()}),
+            "certificate": {**controller_entry(certificates, i),
                             "radii": list(CERTIFICATE_RADII)},
             "settings": {**settings, **({"untrained_seed": args.untrained_seed} if name == "untrained" else {})},
         }

@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> dict:
     if not (math.isfinite(low) and math.isfinite(high) and 0.0 < low < high < 1.0):
         raise SystemExit(f"error: the band [{low}, {high}] from --target/--tolerance must satisfy 0 < low < high < 1")
     objective = Objective.sparsity_target(low, high)
-    result = run_experiment(args, objective, lambda problem: uniform_coefficients(problem, (low + high) / 2),
+    result = run_experiment(args, objective, lambda pb: uniform_coefficients(pb, (low + high) / 2)[list(pb.space.searched)],
                             "sparsity_target")
     print_summary(result)
     print(f"target band [{100 * low:.1f} %, {100 * high:.1f} %]: sparsity {100 * result['sparsity']:.2f} % "

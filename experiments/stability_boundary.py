@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from compact_jax.io import atomic_savefig, atomic_write_json
-from compact_jax.lyapunov.metrics import to_python
+from compact_jax.lyapunov.metrics import controller_entry
 from compact_jax.search.evaluate import evaluate_coefficients
 from compact_jax.search.objective import Objective
 from compact_jax.search.problem import episode_keys
@@ -58,20 +58,18 @@ def uniform_sweep(args, problem) -> list[dict]:
     rows, cs = [], []
     for target in args.sweep:
         try:
-            sub = uniform_coefficients(problem, target)
+            c = uniform_coefficients(problem, target)
         except ValueError as e:
             print(f"sweep: skipping {100 * target:.1f} %: {e}")
             continue
-        c = np.zeros(len(problem.groups), np.float32)
-        c[list(problem.space.searched)] = sub
         cs.append(c)
-        rows.append({"target": target, "coefficient": float(sub.max())})
+        rows.append({"target": target, "coefficient": float(c.max())})
     if not cs:
         return []
     out = evaluate_coefficients(np.stack(cs), problem.params, problem.v_variables,
                                 episode_keys(args.seed, 2, args.verify_episodes), problem.setup)
     for i, row in enumerate(rows):
-        m = to_python({k: v[i] for k, v in out["aggregate"].items()})
+        m = controller_entry(out["aggregate"], i)
         row.update(sparsity=float(out["sparsity"][i]), stable_fraction=m["stable_fraction"],
                    all_stable=m["all_stable"], violations=m["violations"], return_mean=m["return_mean"])
     return rows

@@ -179,6 +179,11 @@ def stability_metrics(
     return {"per_episode": per_episode, "aggregate": aggregate(per_episode)}
 
 
+def controller_entry(metrics: dict[str, Any], i: int) -> dict[str, Any]:
+    """Controller ``i``'s values of population metrics (leading axis P), JSON-ready (``to_python``)."""
+    return to_python({k: v[i] for k, v in metrics.items()})
+
+
 def to_python(tree: Any) -> Any:
     """Arrays of a metrics tree as JSON-ready Python values (lists, ints, floats, bools; NaN/inf → None)."""
 

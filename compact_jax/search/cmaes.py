@@ -25,7 +25,7 @@ from flax import serialization
 from tqdm.auto import tqdm
 
 from compact_jax.io import atomic_write_bytes, atomic_write_json
-from compact_jax.lyapunov.metrics import to_python
+from compact_jax.lyapunov.metrics import controller_entry
 from compact_jax.search.evaluate import Evaluator
 from compact_jax.search.objective import Objective
 from compact_jax.search.space import SearchSpace
@@ -79,7 +79,7 @@ def _record(gen: int, i: int, x, out: dict, fitness) -> dict[str, Any]:
         "c": np.asarray(out["c"][i]).tolist(),
         "sparsity": float(out["sparsity"][i]),
         "fitness": float(fitness[i]),
-        "metrics": to_python({k: v[i] for k, v in out["aggregate"].items()}),
+        "metrics": controller_entry(out["aggregate"], i),
     }
 
 
