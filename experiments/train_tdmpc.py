@@ -29,6 +29,9 @@ _OVERRIDES = {
     "eval_every": "eval_every",
     "eval_episodes": "eval_episodes",
     "checkpoint_every": "checkpoint_every",
+    "lr_decay_start": "lr_decay_start",
+    "lr_decay_steps": "lr_decay_steps",
+    "lr_final": "lr_final",
 }
 
 
@@ -49,6 +52,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--updates-per-step", type=float, help="gradient updates per collected agent step (TD-MPC: 1)")
     ap.add_argument("--batch-size", type=int, help="replay batch size (TD-MPC pixels: 256)")
     ap.add_argument("--lr", type=float, help="Adam learning rate (TD-MPC pixels: 3e-4)")
+    ap.add_argument("--lr-decay-start", type=int,
+                    help="agent step from which the learning rate decays linearly to --lr-final (default: constant "
+                         "lr, as TD-MPC)")
+    ap.add_argument("--lr-decay-steps", type=int, help="agent steps the decay lasts (default 10000)")
+    ap.add_argument("--lr-final", type=float, help="learning rate at the end of the decay (default 3e-5)")
     ap.add_argument("--seed-steps", type=int, help="agent steps of random actions before learning (TD-MPC: 5000)")
     ap.add_argument("--buffer-capacity", type=int, help="replay capacity in agent steps")
     ap.add_argument("--collect-planner", choices=("full", "light"), default=None,

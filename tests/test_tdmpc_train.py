@@ -108,3 +108,30 @@ def test_training_resumes_exactly_and_writes_its_outputs(env, tmp_path, monkeypa
 def test_evaluate_cli_refuses_a_missing_checkpoint(tmp_path):
     with pytest.raises(FileNotFoundError, match="no TD-MPC agent checkpoint"):
         evaluate_main(["--controller", "policy", "--checkpoint", str(tmp_path / "none"), "--out", str(tmp_path)])
+
+
+def test_learning_rate_decay_is_optional_and_linear():
+    """Default: TD-MPC's constant Adam rate. With ``lr_decay_start``, Adam's first step (|update| = lr for a
+    constant gradient) shrinks to ``lr_final`` after the decay; bad decay settings are refused."""
+    from compact_jax.tdmpc.update import optimizers
+
+    def step_size(train_cfg, count):
+        tx, _ = optimizers(train_cfg)
+        params = {"w": jnp.zeros(3)}
+        grads = {"w": jnp.full(3, 0.5)}
+        state = tx.init(params)
+        for _ in range(count):
+            _, state = tx.update(grads, state, params)
+        updates, _ = tx.update(grads, state, params)
+        return float(jnp.abs(updates["w"]).max())
+
+    constant = CFG.train
+    assert step_size(constant, 0) == pytest.approx(constant.lr, rel=1e-3)
+    assert step_size(constant, 30) == pytest.approx(constant.lr, rel=1e-3)
+    decayed = dataclasses.replace(constant, lr_decay_start=10, lr_decay_steps=10, lr_final=constant.lr / 10)
+    assert step_size(decayed, 5) == pytest.approx(constant.lr, rel=1e-3)
+    assert step_size(decayed, 15) == pytest.approx(0.55 * constant.lr, rel=1e-3)
+    assert step_size(decayed, 30) == pytest.approx(constant.lr / 10, rel=1e-3)
+    assert TDMPCConfig.from_dict(CFG.replace(train=decayed).to_dict()).train == decayed
+    with pytest.raises(ValueError, match="lr decay"):
+        dataclasses.replace(constant, lr_decay_start=10, lr_final=2 * constant.lr)

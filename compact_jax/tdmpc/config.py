@@ -186,6 +186,10 @@ class TrainConfig:
     ``updates_per_step``: gradient updates per collected agent step (TD-MPC: 1).
     ``collect_planner``: planner used while collecting data (``None`` = the agent's planner); evaluation always
     uses the agent's planner.
+    ``lr_decay_start`` / ``lr_decay_steps`` / ``lr_final``: optional linear decay of both Adams' learning rate from
+    ``lr`` to ``lr_final`` over ``lr_decay_steps`` agent steps from agent step ``lr_decay_start`` (counted in
+    updates, ``updates_per_step`` per agent step). ``None`` (the default) keeps TD-MPC's constant rate. Not in
+    TD-MPC: it lets a long run settle instead of drifting once the exploration schedules have ended.
     """
 
     steps: int = 100_000
@@ -211,6 +215,9 @@ class TrainConfig:
     eval_episodes: int = 10
     checkpoint_every: int = 10_000
     collect_planner: PlannerConfig | None = None
+    lr_decay_start: int | None = None
+    lr_decay_steps: int = 10_000
+    lr_final: float = 3e-5
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "num_envs", "update_freq", "eval_episodes", "eval_every",
@@ -221,6 +228,10 @@ class TrainConfig:
             raise ValueError(f"seed_steps and aug_pad must be >= 0, got {self.seed_steps}, {self.aug_pad}")
         if self.updates_per_step <= 0:
             raise ValueError(f"updates_per_step must be > 0, got {self.updates_per_step}")
+        if self.lr_decay_start is not None and (self.lr_decay_start < 0 or self.lr_decay_steps < 1
+                                                or not 0 < self.lr_final <= self.lr):
+            raise ValueError(f"lr decay needs lr_decay_start >= 0, lr_decay_steps >= 1 and 0 < lr_final <= lr, got "
+                             f"{self.lr_decay_start}, {self.lr_decay_steps}, {self.lr_final} (lr {self.lr})")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -43,9 +43,16 @@ class TrainState:
 
 
 def optimizers(cfg: TrainConfig) -> tuple[optax.GradientTransformation, optax.GradientTransformation]:
-    """TD-MPC's two optimisers (model without pi; pi alone): gradient-norm clip, then Adam."""
+    """TD-MPC's two optimisers (model without pi; pi alone): gradient-norm clip, then Adam (constant ``lr``, or
+    ``TrainConfig``'s linear decay when ``lr_decay_start`` is set)."""
+    lr: float | optax.Schedule = cfg.lr
+    if cfg.lr_decay_start is not None:
+        per_step = cfg.updates_per_step
+        lr = optax.linear_schedule(cfg.lr, cfg.lr_final, transition_steps=round(cfg.lr_decay_steps * per_step),
+                                   transition_begin=round(cfg.lr_decay_start * per_step))
+
     def make():
-        return optax.chain(optax.clip_by_global_norm(cfg.grad_clip_norm), optax.adam(cfg.lr))
+        return optax.chain(optax.clip_by_global_norm(cfg.grad_clip_norm), optax.adam(lr))
 
     return make(), make()
 
