@@ -1,6 +1,7 @@
 """Latency of compacted (physically smaller) TD-MPC controllers against the dense one.
 
     python -m benchmarks.pruned_latency [--sparsities 0 10 20 30 40] [--reps 1000] [--plan-reps 20]
+                                        [--round-kept 16 [--round-groups 'encoder/Conv_*']]
                                         [--checkpoint PATH] [--seed 0] [--out benchmarks/results]
 
 The shipped agent (``compact_jax.tdmpc.checkpoint.default_checkpoint_path()``, or ``--checkpoint``) is pruned at
@@ -13,6 +14,10 @@ observation in and a numpy action out, after warm-up:
 - ``policy``: ``tanh(π(h(obs)))`` (``planner.policy_action``), ``--reps`` calls: p50/p90 in µs;
 - ``plan``: one full MPPI step (``planner.plan``, the planner state kept on the device between calls, as in a
   control loop), ``--plan-reps`` calls: p50/p90 in ms.
+
+With ``--round-kept M``, each pruned sparsity gets a second controller whose ``--round-groups`` keep a multiple of
+M units (``compact_jax.pruning.round_kept_units``, rounded up): XLA:CPU's convolutions are much slower at 25–31
+channels than at 32 or 16, so rounding the encoder's channels decides whether pruning speeds the policy up.
 
 Calls are interleaved across controllers (one call of each in turn, per repeat), so a load change on a shared
 machine hits every controller alike. FLOPs are ``compact_jax.pruning.count_flops`` of the very call timed (every
@@ -37,7 +42,14 @@ jax.config.update("jax_cpu_enable_async_dispatch", False)
 import numpy as np  # noqa: E402
 
 from compact_jax.io import atomic_write_json, ensure_out_dir  # noqa: E402
-from compact_jax.pruning import COMPONENT, coefficients_for_sparsity, count_flops, find_groups, sparsity  # noqa: E402
+from compact_jax.pruning import (  # noqa: E402
+    COMPONENT,
+    coefficients_for_sparsity,
+    count_flops,
+    find_groups,
+    round_kept_units,
+    sparsity,
+)
 from compact_jax.search.closed_loop import told_closed_loop_fn, told_example_inputs  # noqa: E402
 from compact_jax.tdmpc.checkpoint import default_checkpoint_path, load_agent  # noqa: E402
 from compact_jax.tdmpc.compacted import compacted_agent  # noqa: E402
@@ -118,6 +130,11 @@ def main(argv=None):
                     help="target sparsities in percent of all parameters (component groups only)")
     ap.add_argument("--reps", type=int, default=1000, help="timed batch-1 policy calls per controller")
     ap.add_argument("--plan-reps", type=int, default=200 if gpu else 20, help="timed batch-1 plan calls per controller")
+    ap.add_argument("--round-kept", type=int, default=None,
+                    help="also time each pruned controller with --round-groups rounded up to a multiple of this many "
+                         "kept units")
+    ap.add_argument("--round-groups", nargs="+", default=["encoder/Conv_*"],
+                    help="shell patterns of the group names --round-kept applies to (default: the encoder convs)")
     ap.add_argument("--checkpoint", default=None, help="agent checkpoint (default: the shipped agent)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the random observations")
     ap.add_argument("--out", default="benchmarks/results", help="folder for pruned_latency_<platform>.json")
@@ -127,13 +144,20 @@ def main(argv=None):
     groups = find_groups(told_closed_loop_fn(TOLD(cfg.model)), params, *told_example_inputs(cfg.model))
     component = [g.name for g in groups if g.kind == COMPONENT]
     rows, controllers = [], []
+    variants = []
     for target in args.sparsities:
         c = coefficients_for_sparsity(target / 100.0, groups, component)
+        variants.append((target, None, c))
+        if args.round_kept and target > 0:
+            variants.append((target, args.round_kept, round_kept_units(groups, c, args.round_kept,
+                                                                       tuple(args.round_groups))))
+    for target, rounded_to, c in variants:
         small_cfg, small = compacted_agent(cfg, params, groups, c)
         ctl = Controller(small_cfg, small)
         controllers.append(ctl)
         rows.append({
             "target_sparsity_pct": target,
+            "kept_rounded_to": rounded_to,
             "sparsity_pct": 100.0 * float(sparsity(groups, params, c)),
             "coefficient": float(c.max()),
             "total_params": count_params(small),
@@ -175,19 +199,21 @@ def main(argv=None):
                     "iterations": cfg.planner.iterations, "horizon": cfg.planner.horizon,
                     "elites": cfg.planner.num_elites},
         "reps": {"policy": args.reps, "plan": args.plan_reps, "interleaved": True},
+        "round_kept": {"multiple": args.round_kept, "groups": args.round_groups} if args.round_kept else None,
         "rows": rows,
     }
     out = ensure_out_dir(args.out)
     path = atomic_write_json(out / f"pruned_latency_{device.platform}.json", result)
     print(f"[{result['cpu_model']}, {result['cpu_threads']} CPU threads, jax {jax.__version__}, load avg "
           f"{load_before[0]:.1f}; policy {args.reps} reps, plan {args.plan_reps} reps, interleaved]")
-    header = (f"{'sparsity':>8} {'params':>10} {'policy MFLOP':>12} {'policy p50/p90 (us)':>20} {'speedup':>7} "
+    header = (f"{'sparsity':>8} {'rounded':>7} {'params':>10} {'policy MFLOP':>12} {'policy p50/p90 (us)':>20} {'speedup':>7} "
               f"{'plan GFLOP':>10} {'plan p50/p90 (ms)':>18} {'speedup':>7}")
     print(header)
     print("-" * len(header))
     for r in rows:
         q, p = r["policy_latency_us"], r["plan_latency_ms"]
-        print(f"{r['sparsity_pct']:>7.1f}% {r['total_params']:>10,} {r['flops']['policy'] / 1e6:>12.2f} "
+        rounded = f"x{r['kept_rounded_to']}" if r["kept_rounded_to"] else "-"
+        print(f"{r['sparsity_pct']:>7.1f}% {rounded:>7} {r['total_params']:>10,} {r['flops']['policy'] / 1e6:>12.2f} "
               f"{q['p50']:>9.1f} /{q['p90']:>9.1f} {r['policy_speedup_p50']:>6.2f}x "
               f"{r['flops']['plan'] / 1e9:>10.2f} {p['p50']:>8.1f} /{p['p90']:>8.1f} {r['plan_speedup_p50']:>6.2f}x")
     print(f"wrote {path}")

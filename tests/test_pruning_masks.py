@@ -182,3 +182,28 @@ def test_coefficients_for_sparsity_reach_the_target_with_the_smallest_uniform_c(
         coefficients_for_sparsity(0.5, groups, ["q1/Dense_1"])
     with pytest.raises(ValueError, match=r"target sparsity must be in \[0, 1\)"):
         coefficients_for_sparsity(1.0, groups)
+
+
+def test_round_kept_units_keeps_a_multiple_rounding_up_on_matching_groups_only(told):
+    from compact_jax.pruning import round_kept_units
+
+    _, params, _, groups = told
+    rng = np.random.default_rng(0)
+    c = rng.uniform(0.1, 0.9, len(groups)).astype(np.float32)
+    chosen = [i for i, g in enumerate(groups) if g.name.startswith(("pi/", "q1/"))]
+    assert len(chosen) == 4, groups.names
+    rounded = round_kept_units(groups, c, 3, ("pi/*", "q1/*"))
+    before, after = kept_units(groups, c), kept_units(groups, rounded)
+    assert any(len(before[i]) % 3 for i in chosen)  # the case is not trivial
+    for i, g in enumerate(groups):
+        if i in chosen:
+            assert len(after[i]) % 3 == 0 or len(after[i]) == g.n_units
+            assert len(before[i]) <= len(after[i]) < len(before[i]) + 3
+            assert set(before[i]) <= set(after[i])  # rounding only brings units back
+        else:
+            assert rounded[i] == c[i]
+    assert sparsity(groups, params, rounded) <= sparsity(groups, params, c)
+    with pytest.raises(ValueError, match="no group matches"):
+        round_kept_units(groups, c, 4, ("nothing*",))
+    with pytest.raises(ValueError, match="multiple"):
+        round_kept_units(groups, c, 0)

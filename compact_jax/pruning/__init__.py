@@ -10,7 +10,7 @@ Generic: nothing here knows TD-MPC. Trace the closed loop (a plan or a multi-ste
 dynamics model's output joins the latent group.
 """
 
-from compact_jax.pruning.coefficients import check_coefficients, kept_units
+from compact_jax.pruning.coefficients import check_coefficients, kept_units, round_kept_units
 from compact_jax.pruning.compaction import compact, compacted_shapes, module_widths
 from compact_jax.pruning.flops import count_flops
 from compact_jax.pruning.groups import find_groups
@@ -44,6 +44,7 @@ __all__ = [
     "masked_params",
     "module_widths",
     "rank",
+    "round_kept_units",
     "removed_params",
     "save_compacted",
     "sparsity",

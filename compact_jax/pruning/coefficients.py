@@ -13,6 +13,8 @@ compaction all read it.
 
 from __future__ import annotations
 
+import fnmatch
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -92,3 +94,26 @@ def kept_units(groups: GroupSet, c) -> list[np.ndarray]:
     """The original indices of the units each group keeps, in increasing order."""
     c = concrete_coefficients(groups, c)
     return [np.flatnonzero(keep_units(g, c[i])) for i, g in enumerate(groups)]
+
+
+def round_kept_units(groups: GroupSet, c, multiple: int, patterns: tuple[str, ...] = ("*",)) -> np.ndarray:
+    """Coefficients like ``c`` whose matching groups keep a multiple of ``multiple`` units (rounded up, at most all).
+
+    For deployment: CPU kernels (XLA's convolutions, BLAS micro-kernels) run fastest at channel counts that fill
+    whole vector registers, and a pruned layer of 31 channels can be slower than the dense one of 32. Rounding up
+    keeps more units than ``c`` asked, never fewer, so the result prunes a subset of what ``c`` prunes; re-verify
+    stability with the rounded coefficients all the same, they define a different controller. ``patterns``: shell
+    patterns on group names (``fnmatch``), e.g. ``("encoder/Conv_*",)``; other groups keep their coefficient.
+    """
+    if multiple < 1:
+        raise ValueError(f"multiple must be >= 1, got {multiple}")
+    c = concrete_coefficients(groups, c).copy()
+    matched = [i for i, g in enumerate(groups) if any(fnmatch.fnmatchcase(g.name, p) for p in patterns)]
+    if not matched:
+        raise ValueError(f"no group matches {list(patterns)}; groups are {list(groups.names)}")
+    for i in matched:
+        n = groups[i].n_units
+        kept = n - int(n_removed(groups[i], c[i]))
+        kept = min(n, -(-kept // multiple) * multiple)
+        c[i] = np.float32((n - kept) / n)
+    return c
