@@ -52,6 +52,7 @@ class LyapunovConfig:
     activation: str = "tanh"
 
     def __post_init__(self):
+        object.__setattr__(self, "hidden", tuple(self.hidden))  # a list would make the config unhashable for jit
         if self.latent_dim < 1 or self.features < 1 or any(h < 1 for h in self.hidden):
             raise ValueError(
                 f"latent_dim, features and hidden widths must be >= 1, got {self.latent_dim}, {self.features}, "
