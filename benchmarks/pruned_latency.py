@@ -1,7 +1,7 @@
 """Latency of compacted (physically smaller) TD-MPC controllers against the dense one.
 
     python -m benchmarks.pruned_latency [--sparsities 0 10 20 30 40] [--reps 1000] [--plan-reps 20]
-                                        [--round-kept 16 [--round-groups 'encoder/Conv_*']]
+                                        [--round-kept 16 [--round-groups 'encoder/Conv_*']] [--models DIR ...]
                                         [--checkpoint PATH] [--seed 0] [--out benchmarks/results]
 
 The shipped agent (``compact_jax.tdmpc.checkpoint.default_checkpoint_path()``, or ``--checkpoint``) is pruned at
@@ -18,6 +18,8 @@ observation in and a numpy action out, after warm-up:
 With ``--round-kept M``, each pruned sparsity gets a second controller whose ``--round-groups`` keep a multiple of
 M units (``compact_jax.pruning.round_kept_units``, rounded up): XLA:CPU's convolutions are much slower at 25–31
 channels than at 32 or 16, so rounding the encoder's channels decides whether pruning speeds the policy up.
+``--models`` adds saved pruned models (the ``pruned_model/`` folders Experiments I and II write, cut from the same
+``--checkpoint``), timed beside the others.
 
 Calls are interleaved across controllers (one call of each in turn, per repeat), so a load change on a shared
 machine hits every controller alike. FLOPs are ``compact_jax.pruning.count_flops`` of the very call timed (every
@@ -47,6 +49,7 @@ from compact_jax.pruning import (  # noqa: E402
     coefficients_for_sparsity,
     count_flops,
     find_groups,
+    load_compacted,
     round_kept_units,
     sparsity,
 )
@@ -135,6 +138,9 @@ def main(argv=None):
                          "kept units")
     ap.add_argument("--round-groups", nargs="+", default=["encoder/Conv_*"],
                     help="shell patterns of the group names --round-kept applies to (default: the encoder convs)")
+    ap.add_argument("--models", nargs="+", default=[],
+                    help="saved pruned models to time as well (pruned_model/ folders of experiments.sparsity_target "
+                         "or stability_boundary, cut from --checkpoint)")
     ap.add_argument("--checkpoint", default=None, help="agent checkpoint (default: the shipped agent)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the random observations")
     ap.add_argument("--out", default="benchmarks/results", help="folder for pruned_latency_<platform>.json")
@@ -147,16 +153,27 @@ def main(argv=None):
     variants = []
     for target in args.sparsities:
         c = coefficients_for_sparsity(target / 100.0, groups, component)
-        variants.append((target, None, c))
+        variants.append((target, None, None, c))
         if args.round_kept and target > 0:
-            variants.append((target, args.round_kept, round_kept_units(groups, c, args.round_kept,
-                                                                       tuple(args.round_groups))))
-    for target, rounded_to, c in variants:
+            variants.append((target, args.round_kept, None, round_kept_units(groups, c, args.round_kept,
+                                                                             tuple(args.round_groups))))
+    for model_dir in args.models:
+        try:
+            saved, saved_plan = load_compacted(model_dir)
+        except (FileNotFoundError, ValueError) as e:
+            raise SystemExit(f"error: --models: {e}") from e
+        if (saved_plan.groups.leaf_paths, saved_plan.groups.leaf_shapes) != (groups.leaf_paths, groups.leaf_shapes):
+            raise SystemExit(f"error: --models: {model_dir} was not cut from {args.checkpoint or 'the shipped agent'}")
+        variants.append((None, None, (str(model_dir), saved), np.asarray(saved_plan.coefficients, np.float32)))
+    for target, rounded_to, model, c in variants:
         small_cfg, small = compacted_agent(cfg, params, groups, c)
+        if model is not None:  # time the saved params themselves (the same arrays compaction gives)
+            small = model[1]
         ctl = Controller(small_cfg, small)
         controllers.append(ctl)
         rows.append({
             "target_sparsity_pct": target,
+            "model": None if model is None else model[0],
             "kept_rounded_to": rounded_to,
             "sparsity_pct": 100.0 * float(sparsity(groups, params, c)),
             "coefficient": float(c.max()),
@@ -206,16 +223,20 @@ def main(argv=None):
     path = atomic_write_json(out / f"pruned_latency_{device.platform}.json", result)
     print(f"[{result['cpu_model']}, {result['cpu_threads']} CPU threads, jax {jax.__version__}, load avg "
           f"{load_before[0]:.1f}; policy {args.reps} reps, plan {args.plan_reps} reps, interleaved]")
-    header = (f"{'sparsity':>8} {'rounded':>7} {'params':>10} {'policy MFLOP':>12} {'policy p50/p90 (us)':>20} {'speedup':>7} "
+    header = (f"{'sparsity':>8} {'rounded':>7} {'params':>10} {'policy MFLOP':>12} {'policy p50/p90 (us)':>20} "
+              f"{'speedup':>7} "
               f"{'plan GFLOP':>10} {'plan p50/p90 (ms)':>18} {'speedup':>7}")
     print(header)
     print("-" * len(header))
     for r in rows:
         q, p = r["policy_latency_us"], r["plan_latency_ms"]
-        rounded = f"x{r['kept_rounded_to']}" if r["kept_rounded_to"] else "-"
+        rounded = "model" if r["model"] else (f"x{r['kept_rounded_to']}" if r["kept_rounded_to"] else "-")
         print(f"{r['sparsity_pct']:>7.1f}% {rounded:>7} {r['total_params']:>10,} {r['flops']['policy'] / 1e6:>12.2f} "
               f"{q['p50']:>9.1f} /{q['p90']:>9.1f} {r['policy_speedup_p50']:>6.2f}x "
               f"{r['flops']['plan'] / 1e9:>10.2f} {p['p50']:>8.1f} /{p['p90']:>8.1f} {r['plan_speedup_p50']:>6.2f}x")
+    for i, r in enumerate(rows):
+        if r["model"]:
+            print(f"model {i}: {r['model']}")
     print(f"wrote {path}")
     return result
 

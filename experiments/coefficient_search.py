@@ -14,6 +14,11 @@ Writes into ``--out``: ``results.json``, ``search/`` (the resumable checkpoint a
 ``search_progress.png`` (convergence; every controller evaluated: sparsity against stable fraction),
 ``lyapunov_dense_vs_pruned.png`` (V along the verification episodes) and ``pruned_model/`` (the compacted
 params with their pruning plan, ``compact_jax.pruning.load_compacted``).
+
+``--round-kept M`` rounds the candidates' kept units in ``--round-groups`` up to a multiple of M before selection
+(``compact_jax.pruning.round_kept_units``), so what is selected, verified, reported and saved is the controller with
+hardware-friendly widths; ``stable_in_search`` / ``search_metrics`` still describe the unrounded one the search
+found (``round_kept.search_coefficients``).
 """
 
 from __future__ import annotations
@@ -29,7 +34,8 @@ import numpy as np
 
 from compact_jax.io import atomic_savefig, atomic_write_json, ensure_out_dir
 from compact_jax.lyapunov.metrics import controller_entry
-from compact_jax.pruning import PruningPlan, coefficients_for_sparsity, compact, removed_params, save_compacted
+from compact_jax.pruning import (PruningPlan, coefficients_for_sparsity, compact, removed_params, round_kept_units,
+                                 save_compacted, sparsity)
 from compact_jax.search.cmaes import PRESETS, SearchConfig, run_cmaes
 from compact_jax.search.evaluate import evaluate_coefficients, make_evaluator
 from compact_jax.search.objective import TARGET, Objective
@@ -78,6 +84,12 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
                    help="largest coefficient of a searched group (default 0.95; 1 would cut all but one unit)")
     p.add_argument("--importance", choices=("l2", "l1"), default="l2",
                    help="unit importance on the dense weights that orders pruning within a group (default l2)")
+    p.add_argument("--round-kept", type=int, default=None,
+                   help="for deployment: round the kept units of --round-groups up to a multiple of this (e.g. 16: "
+                        "XLA:CPU runs convolutions much faster at 16 or 32 channels than at 17-31); selection, "
+                        "verification and the saved model then use the rounded controllers (default: no rounding)")
+    p.add_argument("--round-groups", nargs="+", default=["encoder/Conv_*"],
+                   help="shell patterns of the group names --round-kept applies to (default: the encoder convs)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -181,15 +193,21 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
     # keep the best of those stable wherever V certifies the dense loop, then report it on separate *verification*
     # starts (three disjoint streams, so neither the choice nor the report reuses the episodes it was made on).
     candidates = history["candidates"] or [history["best"]]
-    selection = _judge(problem, [r["c"] for r in candidates], episode_keys(args.seed, 1, args.select_episodes))
-    ok = selection["stable_on_certified"] >= 1.0
+    cs = [np.asarray(r["c"], np.float32) for r in candidates]
     s_sel = np.asarray([r["sparsity"] for r in candidates], np.float32)
+    if args.round_kept is not None:  # judge and ship what will be deployed: the rounded controllers
+        try:
+            cs = [round_kept_units(groups, c, args.round_kept, tuple(args.round_groups)) for c in cs]
+        except ValueError as e:
+            raise SystemExit(f"error: --round-kept: {e}") from e
+        s_sel = np.asarray([sparsity(groups, problem.params, c) for c in cs], np.float32)
+    selection = _judge(problem, cs, episode_keys(args.seed, 1, args.select_episodes))
+    ok = selection["stable_on_certified"] >= 1.0
     score = np.asarray(objective.score(s_sel, {"return_mean": selection["return_mean"]}))
     found = bool(history["candidates"]) and bool(ok.any())
     pick = int(np.argmin(np.where(ok, score, np.inf))) if found else int(
         np.lexsort((score, -selection["stable_on_certified"]))[0])
-    chosen = candidates[pick]
-    c = np.asarray(chosen["c"], np.float32)
+    chosen, c, s_chosen = candidates[pick], cs[pick], float(s_sel[pick])
     verify = _judge(problem, [c], episode_keys(args.seed, 2, args.verify_episodes))
     verified, kept = verify["raw"], verify["pruned_stable_on_dense_certified"][0]
     dense_m, pruned_m = controller_entry(verified["aggregate"], 0), controller_entry(verified["aggregate"], 1)
@@ -204,15 +222,19 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
         "controller": args.controller,
         "checkpoint": str(problem.checkpoint),
         **({"target": [objective.target_low, objective.target_high],
-            "in_target": bool(objective.gap(chosen["sparsity"]) <= 0)} if objective.kind == TARGET else {}),
+            "in_target": bool(objective.gap(s_chosen) <= 0)} if objective.kind == TARGET else {}),
         "found": found,
-        "sparsity": float(chosen["sparsity"]),
+        "sparsity": s_chosen,
         "removed_params": int(removed_params(groups, c)),
         "total_params": groups.total_params,
         "controller_params": controller_total,
         "controller_sparsity": controller_sparse,
         "coefficients": {g.name: float(c[i]) for i, g in enumerate(groups)},
         "searched_groups": list(space.names),
+        "round_kept": None if args.round_kept is None else {
+            "multiple": args.round_kept, "groups": list(args.round_groups),
+            "search_sparsity": float(chosen["sparsity"]),
+            "search_coefficients": {g.name: float(chosen["c"][i]) for i, g in enumerate(groups)}},
         "stable_in_search": bool(chosen["metrics"]["all_stable"]),
         "search_metrics": chosen["metrics"],
         "selection": {"episodes": args.select_episodes, "seed_stream": 1, "candidates": len(candidates),
@@ -256,6 +278,10 @@ def print_summary(result: dict) -> None:
     print(f"pruned stable on {v['pruned_stable_on_certified']:.2f} of the {v['dense_certified_episodes']} "
           f"verification episodes where V certifies the dense loop -> {'stable' if result['stable'] else 'NOT stable'}"
           f"; stable fraction {'>=' if v['no_worse_than_dense'] else '<'} the dense one's")
+    if result.get("round_kept"):
+        r = result["round_kept"]
+        print(f"kept units of {', '.join(r['groups'])} rounded up to multiples of {r['multiple']}: sparsity "
+              f"{100 * r['search_sparsity']:.2f} % as searched -> {100 * result['sparsity']:.2f} % as saved")
     nonzero = {k: round(c, 3) for k, c in result["coefficients"].items() if c > 0}
     print("coefficients:", nonzero or "none")
     print("found (feasible in the search and stable on the selection episodes):", "yes" if result["found"] else "NO")

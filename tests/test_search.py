@@ -154,5 +154,18 @@ def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys):
     assert count_params(small) == written["total_params"] - written["removed_params"]
     assert list(plan.coefficients) == pytest.approx(list(written["coefficients"].values()))
     assert "found (feasible in the search and stable on the selection episodes): yes" in capsys.readouterr().out
-    again = stability_boundary.main(argv + ["--resume"])  # nothing left to search: the same answer
-    assert again["coefficients"] == result["coefficients"]
+    assert result["round_kept"] is None
+
+    # Deployment rounding: the same search resumed (nothing left to search; exact resume is tested above), its
+    # candidates' conv channels rounded up to multiples of 8 before selection.
+    rounded = stability_boundary.main(argv + ["--resume", "--round-kept", "8"])
+    searched = rounded["round_kept"]["search_coefficients"]  # the picked candidate as the search found it
+    for name, c in rounded["coefficients"].items():
+        assert c <= searched[name] if name.startswith("encoder/Conv_") else c == searched[name]
+    assert rounded["sparsity"] <= rounded["round_kept"]["search_sparsity"]
+    convs = {k: w for k, w in rounded["module_widths"].items() if k.startswith("encoder/Conv_")}
+    assert len(convs) == 4 and all(w % 8 == 0 for w in convs.values()), convs
+    small, plan = load_compacted(out / "pruned_model")
+    assert count_params(small) == rounded["total_params"] - rounded["removed_params"]
+    with pytest.raises(SystemExit, match="no group matches"):
+        stability_boundary.main(argv + ["--resume", "--round-kept", "8", "--round-groups", "nothing*"])
