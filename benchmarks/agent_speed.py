@@ -34,6 +34,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from compact_jax.envs import PendulumSwingup  # noqa: E402
+from benchmarks.timing import percentiles  # noqa: E402
 from compact_jax.io import atomic_write_json, ensure_out_dir  # noqa: E402
 from compact_jax.tdmpc.buffer import add_episodes, create_buffer  # noqa: E402
 from compact_jax.tdmpc.config import TDMPCConfig  # noqa: E402
@@ -41,12 +42,6 @@ from compact_jax.tdmpc.model import count_params, forward_flops, init_params  # 
 from compact_jax.tdmpc.planner import init_planner_state, plan, plan_flops, policy_action  # noqa: E402
 from compact_jax.tdmpc.rollout import agent_episodes  # noqa: E402
 from compact_jax.tdmpc.update import create_train_state, update_many  # noqa: E402
-
-
-def _percentiles(times_s: list[float], scale: float) -> dict[str, float]:
-    t = np.asarray(times_s) * scale
-    return {"p50": float(np.percentile(t, 50)), "p90": float(np.percentile(t, 90)),
-            "p99": float(np.percentile(t, 99)), "mean": float(t.mean()), "n": int(t.size)}
 
 
 def _timed(fn, *args):
@@ -69,7 +64,7 @@ def bench_plan(cfg: TDMPCConfig, params, calls: int, warmup: int, rng: np.random
         action, state = step(params, obs[i % len(obs)], state, keys.pop())
         np.asarray(action)
         times.append(time.perf_counter() - start)
-    lat = _percentiles(times, 1e3)
+    lat = percentiles(times, 1e3, (50, 90, 99))
     flops = plan_flops(cfg)
     return {"compile_s": compile_s, "latency_ms": lat, "flops": flops, "gflops_per_s_p50": flops / lat["p50"] / 1e6}
 
@@ -86,7 +81,8 @@ def bench_policy(cfg: TDMPCConfig, params, calls: int, rng: np.random.Generator)
         np.asarray(act(params, obs[i % 8]))
         times.append(time.perf_counter() - start)
     f = forward_flops(cfg.model)
-    return {"compile_s": compile_s, "latency_us": _percentiles(times, 1e6), "flops": f["encoder"] + f["pi"]}
+    latency = percentiles(times, 1e6, (50, 90, 99))
+    return {"compile_s": compile_s, "latency_us": latency, "flops": f["encoder"] + f["pi"]}
 
 
 def bench_population(cfg: TDMPCConfig, params, sizes: list[int], repeats: int, rng: np.random.Generator) -> list:

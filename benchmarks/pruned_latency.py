@@ -43,6 +43,7 @@ jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 import numpy as np  # noqa: E402
 
+from benchmarks.timing import percentiles  # noqa: E402
 from compact_jax.io import atomic_write_json, ensure_out_dir  # noqa: E402
 from compact_jax.pruning import (  # noqa: E402
     COMPONENT,
@@ -58,12 +59,6 @@ from compact_jax.tdmpc.checkpoint import default_checkpoint_path, load_agent  # 
 from compact_jax.tdmpc.compacted import compacted_agent  # noqa: E402
 from compact_jax.tdmpc.model import TOLD, count_params  # noqa: E402
 from compact_jax.tdmpc.planner import init_planner_state, plan, policy_action  # noqa: E402
-
-
-def _percentiles(times_s: list[float], scale: float) -> dict[str, float]:
-    t = np.asarray(times_s) * scale
-    return {"p50": float(np.percentile(t, 50)), "p90": float(np.percentile(t, 90)), "mean": float(t.mean()),
-            "n": int(t.size)}
 
 
 def _cpu_model() -> str:
@@ -159,21 +154,20 @@ def main(argv=None):
                                                                              tuple(args.round_groups))))
     for model_dir in args.models:
         try:
-            saved, saved_plan = load_compacted(model_dir)
+            saved_plan = load_compacted(model_dir)[1]
         except (FileNotFoundError, ValueError) as e:
             raise SystemExit(f"error: --models: {e}") from e
         if (saved_plan.groups.leaf_paths, saved_plan.groups.leaf_shapes) != (groups.leaf_paths, groups.leaf_shapes):
             raise SystemExit(f"error: --models: {model_dir} was not cut from {args.checkpoint or 'the shipped agent'}")
-        variants.append((None, None, (str(model_dir), saved), np.asarray(saved_plan.coefficients, np.float32)))
+        # compaction is deterministic: the saved plan's coefficients rebuild the saved params exactly
+        variants.append((None, None, str(model_dir), np.asarray(saved_plan.coefficients, np.float32)))
     for target, rounded_to, model, c in variants:
         small_cfg, small = compacted_agent(cfg, params, groups, c)
-        if model is not None:  # time the saved params themselves (the same arrays compaction gives)
-            small = model[1]
         ctl = Controller(small_cfg, small)
         controllers.append(ctl)
         rows.append({
             "target_sparsity_pct": target,
-            "model": None if model is None else model[0],
+            "model": model,
             "kept_rounded_to": rounded_to,
             "sparsity_pct": 100.0 * float(sparsity(groups, params, c)),
             "coefficient": float(c.max()),
@@ -191,8 +185,8 @@ def main(argv=None):
     policy_times = interleaved(controllers, "act", args.reps, warmup=50, obs=obs)
     plan_times = interleaved(controllers, "plan", args.plan_reps, warmup=2, obs=obs)
     for row, pt, qt in zip(rows, policy_times, plan_times):
-        row["policy_latency_us"] = _percentiles(pt, 1e6)
-        row["plan_latency_ms"] = _percentiles(qt, 1e3)
+        row["policy_latency_us"] = percentiles(pt, 1e6)
+        row["plan_latency_ms"] = percentiles(qt, 1e3)
     base = rows[0]
     for row in rows:
         row["policy_speedup_p50"] = base["policy_latency_us"]["p50"] / row["policy_latency_us"]["p50"]

@@ -21,13 +21,8 @@ import time
 
 import numpy as np
 
+from benchmarks.timing import percentiles
 from compact_jax.io import atomic_write_json, ensure_out_dir
-
-
-def _percentiles(times_s, scale):
-    t = np.asarray(times_s) * scale
-    return {"p50": float(np.percentile(t, 50)), "p90": float(np.percentile(t, 90)), "mean": float(t.mean()),
-            "n": int(t.size)}
 
 
 def _time_calls(fn, calls: int, warmup: int) -> list[float]:
@@ -161,13 +156,13 @@ def main(argv=None):
         i = next(calls)
         plan(obs[i % 8], t0=i == 0).numpy()
 
-    plan_ms = _percentiles(_time_calls(plan_once, args.plan_calls, 5), 1e3)
+    plan_ms = percentiles(_time_calls(plan_once, args.plan_calls, 5), 1e3)
 
     @torch.no_grad()
     def policy_once():
         model.pi(model.h(obs[0].unsqueeze(0))).numpy()
 
-    policy_us = _percentiles(_time_calls(policy_once, args.policy_calls, 50), 1e6)
+    policy_us = percentiles(_time_calls(policy_once, args.policy_calls, 50), 1e6)
 
     x_t, w_t = torch.ones(537, 512), torch.ones(512, 512)
     mm_torch = float(np.median(_time_calls(lambda: x_t @ w_t, 200, 10)))
