@@ -188,7 +188,7 @@ class PendulumSwingup:
         zero = jnp.zeros((), jnp.float32)
         info = {
             "step": jnp.zeros((), jnp.int32),
-            "angle": _wrap_angle(data.qpos[0]),
+            "angle": wrap_angle(data.qpos[0]),
             "angular_velocity": data.qvel[0],
             "invalid_action": jnp.zeros((), jnp.int32),
         }
@@ -226,7 +226,7 @@ class PendulumSwingup:
         info = {
             **state.info,
             "step": state.info["step"] + 1,
-            "angle": _wrap_angle(data.qpos[0]),
+            "angle": wrap_angle(data.qpos[0]),
             "angular_velocity": data.qvel[0],
             "invalid_action": jnp.maximum(state.info["invalid_action"], (~valid).astype(jnp.int32)),
         }
@@ -253,7 +253,7 @@ class PendulumSwingup:
         return self.reset_to(jnp.asarray(angle), jnp.asarray(angular_velocity)).obs
 
 
-def _wrap_angle(angle: jax.Array) -> jax.Array:
+def wrap_angle(angle: jax.Array) -> jax.Array:
     """Map an angle to [-π, π)."""
     return jnp.mod(angle + jnp.pi, 2 * jnp.pi) - jnp.pi
 

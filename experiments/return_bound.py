@@ -1,0 +1,194 @@
+"""The optimal return of the swing-up, and how close a controller comes to it on the same starts.
+
+    python -m experiments.return_bound --out runs/return_bound [--compare runs/eval_plan/results.json ...]
+
+Solves the task by dynamic programming on the true state (``compact_jax.envs.optimal``) and reports
+
+- the optimal expected return: the optimal value from rest, averaged over the start angle (uniform in [−π, π), as the
+  environment draws it), and the optimal return by start angle;
+- the optimal controller run in the MJX environment from the ``--episodes`` starts of ``--seed``, which are the starts
+  ``experiments.evaluate`` uses at that seed, with the grid's prediction beside it;
+- how often even the optimal controller's mean over ``--window`` random episodes reaches ``--target`` (the paper's
+  858.6, a mean over a handful of episodes), by Monte Carlo over start angles;
+- for every ``--compare`` file (``results.json`` of ``experiments.evaluate``): the optimal controller on the same
+  starts, the gap per episode and the fraction of the optimum the controller reaches.
+
+Writes ``OUT/results.json`` and ``OUT/optimal_return_by_start.png`` (optimal return vs start angle, with the compared
+controllers' episodes on it) and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from compact_jax.envs import PendulumSwingup
+from compact_jax.envs.optimal import OptimalConfig, OptimalSwingup
+from compact_jax.envs.rollout import episode, feedback
+from compact_jax.io import atomic_savefig, atomic_write_json, ensure_out_dir
+
+PAPER_RETURN = 858.6  # COM-PACT Table 1, "Episode Reward (avg.)"
+GRIDS = {"default": OptimalConfig.default, "coarse": OptimalConfig.coarse}
+
+
+def optimal_episodes(env: PendulumSwingup, solver: OptimalSwingup, seed: int, episodes: int):
+    """The optimal controller from the starts ``experiments.evaluate`` uses at ``seed``: (start angles, returns)."""
+    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+    returns, trace = jax.jit(jax.vmap(lambda k: episode(env, feedback(solver), None, k)))(keys)
+    starts = jax.vmap(lambda k: env.reset(jax.random.split(k)[0]).info["angle"])(keys)
+    return np.asarray(starts), np.asarray(returns)
+
+
+def window_mean_reaches(solver: OptimalSwingup, target: float, window: int, samples: int, seed: int) -> float:
+    """P(mean optimal return over ``window`` uniform random starts >= target), Monte Carlo."""
+    rng = np.random.default_rng(seed)
+    angles = jnp.asarray(rng.uniform(-np.pi, np.pi, (samples, window)), jnp.float32)
+    values = solver.value(angles, jnp.zeros_like(angles), solver.horizon)
+    return float(jnp.mean(jnp.mean(values, axis=1) >= target))
+
+
+def read_evaluation(path: str) -> dict:
+    """A ``results.json`` of ``experiments.evaluate``, checked for what the comparison needs."""
+    p = Path(path)
+    if not p.is_file():
+        raise SystemExit(f"error: --compare {path}: no such file")
+    try:
+        result = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"error: --compare {path} is not valid JSON ({e})") from None
+    missing = [k for k in ("seed", "episodes", "rewards") if k not in result]
+    if missing:
+        raise SystemExit(f"error: --compare {path} lacks {missing}: pass a results.json of experiments.evaluate")
+    if len(result["rewards"]) != result["episodes"]:
+        raise SystemExit(f"error: --compare {path} has {len(result['rewards'])} rewards for "
+                         f"{result['episodes']} episodes")
+    return result
+
+
+def plot_by_start(path: Path, solver: OptimalSwingup, realised: dict, comparisons: list[dict], target: float):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(10, 6.5))
+    order = np.argsort(np.asarray(solver.angles))
+    ax.plot(np.degrees(np.asarray(solver.angles))[order], np.asarray(solver.start_values())[order], color="k",
+            lw=1.5, label=f"optimal (dynamic programming), mean {solver.expected_return():.1f}")
+    ax.scatter(realised["start_angle_deg"], realised["rewards"], s=30, facecolors="none", edgecolors="k",
+               label="optimal controller run in MJX")
+    for comparison, colour in zip(comparisons, plt.rcParams["axes.prop_cycle"].by_key()["color"]):
+        ax.scatter(comparison["start_angle_deg"], comparison["rewards"], s=18, color=colour,
+                   label=f"{comparison['label']}: {comparison['mean_reward']:.1f} "
+                         f"({100 * comparison['fraction_of_optimal']:.1f} % of optimal on its starts)")
+    ax.axhline(target, color="tab:red", ls="--", lw=1, label=f"target {target}")
+    ax.set(xlabel="start angle (deg, 0 = upright, at rest)", ylabel="episode return", xlim=(-180, 180),
+           title="Swing-up: the best return any controller can get, by start")
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2)
+    fig.tight_layout()
+    atomic_savefig(fig, path)
+    plt.close(fig)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.return_bound", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, help="output folder for results.json and the figure")
+    p.add_argument("--seed", type=int, default=1000,
+                   help="starts of the MJX check (those of experiments.evaluate --seed) and the Monte Carlo seed")
+    p.add_argument("--episodes", type=int, default=30, help="episodes of the optimal controller in MJX (>= 1)")
+    p.add_argument("--compare", nargs="*", default=[],
+                   help="results.json files of experiments.evaluate to compare with the optimum on their starts")
+    p.add_argument("--grid", choices=sorted(GRIDS), default="default",
+                   help="dynamic-programming grid: default (720 angles × 481 velocities × 9 torques) or coarse")
+    p.add_argument("--target", type=float, default=PAPER_RETURN, help="return to compare with (default: the paper's)")
+    p.add_argument("--window", type=int, default=10, help="episodes a reported mean is taken over (default 10)")
+    p.add_argument("--samples", type=int, default=100_000, help="Monte Carlo draws of --window starts (>= 100)")
+    return p
+
+
+def main(argv=None) -> dict:
+    args = build_parser().parse_args(argv)
+    for flag, value, low in (("--episodes", args.episodes, 1), ("--window", args.window, 1),
+                             ("--samples", args.samples, 100)):
+        if value < low:
+            raise SystemExit(f"error: {flag} must be >= {low}, got {value}")
+    evaluations = [(path, read_evaluation(path)) for path in args.compare]
+    out = ensure_out_dir(args.out)
+    env = PendulumSwingup()
+    runs = {(args.seed, args.episodes)} | {(e["seed"], e["episodes"]) for _, e in evaluations}
+    with tqdm(total=1 + len(runs), desc="return bound", unit="stage") as bar:
+        solver = OptimalSwingup(env, GRIDS[args.grid]())
+        bar.update()
+        rollouts = {}
+        for seed, episodes in sorted(runs):
+            rollouts[seed, episodes] = optimal_episodes(env, solver, seed, episodes)
+            bar.update()
+
+    starts, rewards = rollouts[args.seed, args.episodes]
+    start_values = np.asarray(solver.start_values())
+    realised = {
+        "seed": args.seed, "episodes": args.episodes,
+        "start_angle_deg": np.degrees(starts).round(2).tolist(), "rewards": rewards.tolist(),
+        "mean_reward": float(rewards.mean()), "std_reward": float(rewards.std()),
+        "predicted_mean": float(jnp.mean(solver.value(jnp.asarray(starts), 0.0, solver.horizon))),
+    }
+    comparisons = []
+    for path, evaluation in evaluations:
+        starts, best = rollouts[evaluation["seed"], evaluation["episodes"]]
+        theirs = np.asarray(evaluation["rewards"], float)
+        comparisons.append({
+            "file": path, "label": Path(path).parent.name,
+            "controller": evaluation.get("controller"), "checkpoint": evaluation.get("checkpoint"),
+            "seed": evaluation["seed"], "episodes": evaluation["episodes"],
+            "start_angle_deg": np.degrees(starts).round(2).tolist(), "rewards": theirs.tolist(),
+            "optimal_rewards": best.tolist(), "mean_reward": float(theirs.mean()),
+            "optimal_mean_same_starts": float(best.mean()), "gap": float(best.mean() - theirs.mean()),
+            "fraction_of_optimal": float(theirs.mean() / best.mean()),
+        })
+    angles_5deg = np.arange(-180, 180, 5.0)
+    result = {
+        "target_return": args.target, "window": args.window,
+        "expected_optimal_return": solver.expected_return(),
+        "optimal_return_std_over_starts": float(start_values.std()),
+        "bottom_start_optimal_return": float(solver.value(jnp.pi, 0.0, solver.horizon)),
+        "p_window_mean_reaches_target": window_mean_reaches(solver, args.target, args.window, args.samples,
+                                                            args.seed),
+        "optimal_by_start": {
+            "angle_deg": angles_5deg.tolist(),
+            "return": np.asarray(solver.value(jnp.radians(angles_5deg), 0.0, solver.horizon)).round(1).tolist(),
+        },
+        "realised": realised, "comparisons": comparisons,
+        "grid": {"name": args.grid, **dataclasses.asdict(solver.config)},
+        "dynamics": dataclasses.asdict(solver.dynamics),
+    }
+    atomic_write_json(out / "results.json", result)
+    plot_by_start(out / "optimal_return_by_start.png", solver, realised, comparisons, args.target)
+
+    print(f"optimal expected return {result['expected_optimal_return']:.1f} "
+          f"(std over starts {result['optimal_return_std_over_starts']:.1f}, from the bottom "
+          f"{result['bottom_start_optimal_return']:.1f}); target {args.target}: the optimal controller's mean over "
+          f"{args.window} random episodes reaches it with probability {result['p_window_mean_reaches_target']:.2f}")
+    print(f"{'controller':<36} {'seed':>6} {'episodes':>8} {'mean':>8} {'optimal':>8} {'gap':>7} {'of opt.':>8}")
+    print(f"{'optimal (DP) in MJX':<36} {args.seed:>6} {args.episodes:>8} {realised['mean_reward']:>8.1f} "
+          f"{realised['predicted_mean']:>8.1f} {'':>7} {'':>8}")
+    for c in comparisons:
+        print(f"{c['label'][:36]:<36} {c['seed']:>6} {c['episodes']:>8} {c['mean_reward']:>8.1f} "
+              f"{c['optimal_mean_same_starts']:>8.1f} {c['gap']:>7.1f} {100 * c['fraction_of_optimal']:>7.1f}%")
+    print(f"wrote {out / 'results.json'}")
+    return result
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except (FileNotFoundError, ValueError) as e:
+        sys.exit(f"error: {e}")
