@@ -127,6 +127,7 @@ def main(argv=None) -> dict:
     runs = {(args.seed, args.episodes)} | {(e["seed"], e["episodes"]) for _, e in evaluations}
     with tqdm(total=1 + len(runs), desc="return bound", unit="stage") as bar:
         solver = OptimalSwingup(env, GRIDS[args.grid]())
+        solver.values.block_until_ready()  # so the bar times the solve, not its dispatch
         bar.update()
         rollouts = {}
         for seed, episodes in sorted(runs):
