@@ -42,7 +42,7 @@ GRIDS = {"default": OptimalConfig.default, "coarse": OptimalConfig.coarse}
 def optimal_episodes(env: PendulumSwingup, solver: OptimalSwingup, seed: int, episodes: int):
     """The optimal controller from the starts ``experiments.evaluate`` uses at ``seed``: (start angles, returns)."""
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
-    returns, trace = jax.jit(jax.vmap(lambda k: episode(env, feedback(solver), None, k)))(keys)
+    returns, _ = jax.jit(jax.vmap(lambda k: episode(env, feedback(solver), None, k)))(keys)
     starts = jax.vmap(lambda k: env.reset(jax.random.split(k)[0]).info["angle"])(keys)
     return np.asarray(starts), np.asarray(returns)
 
