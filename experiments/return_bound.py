@@ -34,8 +34,8 @@ from compact_jax.envs import PendulumSwingup
 from compact_jax.envs.optimal import OptimalConfig, OptimalSwingup
 from compact_jax.envs.rollout import episode, feedback
 from compact_jax.io import atomic_savefig, atomic_write_json, ensure_out_dir
+from compact_jax.tdmpc.train import TARGET_RETURN
 
-PAPER_RETURN = 858.6  # COM-PACT Table 1, "Episode Reward (avg.)"
 GRIDS = {"default": OptimalConfig.default, "coarse": OptimalConfig.coarse}
 
 
@@ -109,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="results.json files of experiments.evaluate to compare with the optimum on their starts")
     p.add_argument("--grid", choices=sorted(GRIDS), default="default",
                    help="dynamic-programming grid: default (720 angles × 481 velocities × 9 torques) or coarse")
-    p.add_argument("--target", type=float, default=PAPER_RETURN, help="return to compare with (default: the paper's)")
+    p.add_argument("--target", type=float, default=TARGET_RETURN, help="return to compare with (default: the paper's)")
     p.add_argument("--window", type=int, default=10, help="episodes a reported mean is taken over (default 10)")
     p.add_argument("--samples", type=int, default=100_000, help="Monte Carlo draws of --window starts (>= 100)")
     return p
