@@ -43,21 +43,27 @@ import numpy as np
 
 from compact_jax.io import atomic_savefig, atomic_write_json
 from compact_jax.presets import from_preset, preset_names
-from compact_jax.pruning import PruningPlan, coefficients_for_sparsity, module_widths, round_kept_units
+from compact_jax.pruning import (COMPENSATIONS, PruningPlan, coefficients_for_sparsity, module_widths,
+                                 round_kept_units)
+from compact_jax.pruning.compensation import DEFAULT_RIDGE
+from compact_jax.pruning.importance import DATA_METHODS
 from compact_jax.search.cmaes import SearchConfig, run_cmaes
 from compact_jax.search.compacted import compacted_agent, save_pruned_agent
 from compact_jax.search.evaluate import make_evaluator
 from compact_jax.search.latency import latency_check, load_latency_model, with_predicted_latency
 from compact_jax.search.objective import TARGET, Objective
-from compact_jax.search.problem import Problem, certified_starts, load_problem
+from compact_jax.search.finetune import finetune_pruned
+from compact_jax.search.problem import Problem, certified_starts, load_problem, with_base
 from compact_jax.search.select import Verification, search_candidates, search_result, select_candidate, verify
 from compact_jax.search.state import SearchState, require_checkpoint
 from compact_jax.tdmpc.config import PlannerConfig
 from compact_jax.tdmpc.rollout import CONTROLLERS
 from experiments import cli
+from experiments.finetune import add_finetune_args, finetune_config
 from experiments.plots import plot_v_traces
 
 CANDIDATE_FACTOR = 4  # candidate starts per certified search episode
+SEARCH_IMPORTANCE = ("l2", "l1") + DATA_METHODS  # taylor needs a loss the search does not have
 
 
 def uniform_coefficients(problem: Problem, target: float) -> np.ndarray:
@@ -95,8 +101,25 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
                      "other fresh episodes on which the picked controller and the dense one are compared (default 20)")
     p.add_argument("--max-coefficient", type=float, default=0.95,
                    help="largest coefficient of a searched group (default 0.95; 1 would cut all but one unit)")
-    p.add_argument("--importance", choices=("l2", "l1"), default="l2",
-                   help="unit importance on the dense weights that orders pruning within a group (default l2)")
+    p.add_argument("--importance", choices=SEARCH_IMPORTANCE, default="obs",
+                   help="unit importance that orders pruning within a group: obs (default: the output error each "
+                        "removal leaves after the least-squares refit, greedy OBS on calibration data), activation, "
+                        "variance (data-driven) or l2, l1 (dense weights)")
+    p.add_argument("--compensation", choices=COMPENSATIONS, default="lstsq",
+                   help="what the layers reading a removed unit do: lstsq (default: refit their kept weights and "
+                        "bias by ridge least squares on calibration data, per candidate), mean (fold the unit's mean "
+                        "into the bias) or none (zero it)")
+    p.add_argument("--ridge", type=float, default=DEFAULT_RIDGE,
+                   help=f"ridge of the lstsq refit, relative to the mean input variance (default {DEFAULT_RIDGE})")
+    cli.add_positive(p, "--calibration-episodes", 32,
+                     "dense closed-loop episodes whose states calibrate compensation and importance (default 32)")
+    cli.add_positive(p, "--finetune-steps", 0,
+                     "distil the dense agent into the selected controller for this many steps before its "
+                     "verification (DAgger, experiments.finetune; default 0: no fine-tuning)", minimum=0)
+    cli.add_positive(p, "--rounds", 1,
+                     "iterative pruning: search, fine-tune the selected controller, search again on top of it, "
+                     "this many times (needs --finetune-steps > 0; default 1)")
+    add_finetune_args(p)
     cli.add_positive(p, "--round-kept", None,
                      "for deployment: round the kept units of --round-groups up to a multiple of this (e.g. 16: "
                      "XLA:CPU runs convolutions much faster at 16 or 32 channels than at 17-31); selection, "
@@ -122,6 +145,12 @@ def check_search_input(args) -> SearchConfig:
     """The search settings, after the checks that need no agent: flags, and with ``--resume`` a checkpoint to
     resume (so a missing one is refused before any work)."""
     config = search_config(args)
+    if args.rounds > 1 and args.finetune_steps == 0:
+        raise ValueError("--rounds > 1 prunes a fine-tuned controller further: give --finetune-steps > 0")
+    if not args.ridge >= 0:
+        raise ValueError(f"--ridge must be >= 0, got {args.ridge}")
+    if args.finetune_steps > 0:
+        finetune_config(args, args.finetune_steps)
     if args.resume:
         require_checkpoint(Path(args.out) / "search")
     latency_model(args)
@@ -147,7 +176,8 @@ def build_problem(args) -> Problem:
     planner = PlannerConfig.light() if (args.controller == "plan" and args.planner == "light") else None
     cli.agent_env(args)  # refuses an --integrator other than the agent's
     problem = load_problem(args.checkpoint, args.lyapunov, args.controller, args.importance, args.max_coefficient,
-                           planner)
+                           planner, compensation=args.compensation, ridge=args.ridge,
+                           calibration_episodes=args.calibration_episodes, seed=args.seed)
     if args.round_kept is not None:  # a pattern that matches no group is refused now, not after the search
         try:
             round_kept_units(problem.groups, np.zeros(len(problem.groups), np.float32), args.round_kept,
@@ -198,8 +228,9 @@ class Experiment:
 
 
 def run_experiment(args, objective: Objective, initial_c, name: str, problem: Problem | None = None) -> Experiment:
-    """Search, select, verify and save the pruned agent; nothing else is written (``write_outputs`` does that).
-    ``initial_c(problem)``: CMA's start on the searched groups."""
+    """Search, select, verify (fine-tune and verify again), for ``--rounds`` rounds, and save the pruned agent;
+    nothing else is written (``write_outputs`` does that). ``initial_c(problem)``: CMA's start on the searched
+    groups in the first round; a later round starts where the previous one ended, on its fine-tuned controller."""
     t_start = time.perf_counter()
     config = check_search_input(args)
     problem = build_problem(args) if problem is None else problem
@@ -208,22 +239,36 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
     objective = objective.with_latency_budget(args.latency_budget_ms)
     out = cli.out_dir(args)
     keys, certification = certified_starts(problem, args.seed, 0, config.episodes, CANDIDATE_FACTOR * config.episodes)
-    evaluate = make_evaluator(problem.params, problem.v_variables, keys, problem.setup)
-    if latency is not None:
-        evaluate = with_predicted_latency(evaluate, latency, problem.groups)
-    search = run_cmaes(evaluate, problem.space, objective, config, args.seed, c0, checkpoint_dir=out / "search",
-                       resume=args.resume, progress=not args.no_progress)
-    candidates = search_candidates(problem, search, args.round_kept, tuple(args.round_groups))
-    selection = select_candidate(problem, objective, candidates, args.seed, args.select_episodes)
-    verification = verify(problem, selection.coefficients, args.seed, args.verify_episodes)
-    model_dir, widths = save_model(out / "pruned_model", problem, selection.coefficients)
+    rounds = []
+    for r in range(args.rounds):
+        here = out if r == 0 else out / f"round_{r + 1}"
+        step = search_round(args, problem, objective, config, keys, c0, here, r, latency)
+        rounds.append(step)
+        if r + 1 < args.rounds:
+            c = step["selection"].coefficients
+            problem = with_base(problem, step["finetuned"].expanded, c, args.importance, args.compensation,
+                                args.ridge, args.calibration_episodes, args.seed)
+            c0 = np.minimum(c[list(problem.space.searched)], problem.space.max_coefficient)
+    last = rounds[-1]
+    selection, before, tuned = last["selection"], last["verification"], last["finetuned"]
+    after = last.get("after")
+    c = selection.coefficients
+    model_dir, widths = save_model(out / "pruned_model", problem, c, tuned)
     round_kept = None if args.round_kept is None else {"multiple": args.round_kept, "groups": list(args.round_groups)}
+    final = before if after is None else after
     result = {
         "experiment": name,
         "seed": args.seed,
         "controller": args.controller,
         "checkpoint": cli.display_path(problem.checkpoint),
-        **search_result(problem, objective, config, search, selection, verification, certification, round_kept),
+        **search_result(problem, objective, config, last["search"], selection, final, certification, round_kept),
+        "pruning": problem.pruning_info,
+        "finetune": {"steps": args.finetune_steps, "before": before.to_dict(),
+                     "after": None if after is None else after.to_dict(),
+                     **({} if tuned is None else {"config": dataclasses.asdict(finetune_config(args, args.finetune_steps)),
+                                                  "wall_s": tuned.log["wall_s"],
+                                                  "steps_per_s": _rate(args.finetune_steps, tuned.log["wall_s"])})},
+        "rounds": [round_summary(problem, rd) for rd in rounds],
         "module_widths": widths,
         "pruned_model": cli.display_path(model_dir),
         "latency": None if latency is None else latency_check(problem.cfg, problem.params, problem.groups,
@@ -231,13 +276,60 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
                                                               args.latency_budget_ms),
         "wall_s": round(time.perf_counter() - t_start, 1),
     }
-    return Experiment(result, search, objective, verification, out)
+    return Experiment(result, last["search"], objective, final, out)
 
 
-def save_model(path: Path, problem: Problem, c) -> tuple[Path, dict[str, int]]:
-    """Compact the dense agent with ``c`` and save it as a pruned agent (with its plan, in the dense agent's env);
-    returns its folder and the compacted model's module widths."""
-    small_cfg, small = compacted_agent(problem.cfg, problem.params, problem.groups, c)
+def _rate(steps: int, wall_s: float) -> float | None:
+    return round(steps / wall_s, 3) if wall_s > 0 else None
+
+
+def search_round(args, problem: Problem, objective: Objective, config: SearchConfig, keys, c0, here: Path,
+                 index: int, latency=None) -> dict[str, Any]:
+    """One round: search (resumed from ``here/search`` if asked and there), select, verify; with
+    ``--finetune-steps``, fine-tune the pick (checkpointed in ``here/finetune``) and verify it again."""
+    evaluate = make_evaluator(problem.params, problem.v_variables, keys, problem.setup, problem.compensation,
+                              problem.base)
+    if latency is not None:
+        evaluate = with_predicted_latency(evaluate, latency, problem.groups)
+    resume = args.resume and (here / "search").exists()
+    settings = {"pruning": {"importance": args.importance, "compensation": args.compensation, "ridge": args.ridge,
+                            "calibration_episodes": args.calibration_episodes, "round": index + 1}}
+    search = run_cmaes(evaluate, problem.space, objective, config, args.seed, c0, checkpoint_dir=here / "search",
+                       resume=resume, progress=not args.no_progress, extra_settings=settings)
+    candidates = search_candidates(problem, search, args.round_kept, tuple(args.round_groups))
+    selection = select_candidate(problem, objective, candidates, args.seed, args.select_episodes)
+    verification = verify(problem, selection.coefficients, args.seed, args.verify_episodes)
+    step = {"search": search, "selection": selection, "verification": verification, "finetuned": None}
+    if args.finetune_steps > 0:
+        tuned = finetune_pruned(problem, selection.coefficients, finetune_config(args, args.finetune_steps),
+                                args.seed, here / "finetune", resume=args.resume, progress=not args.no_progress,
+                                settings=settings)
+        step.update(finetuned=tuned, after=verify(problem, selection.coefficients, args.seed, args.verify_episodes,
+                                                  controller=tuned.expanded))
+    return step
+
+
+def round_summary(problem: Problem, step: dict) -> dict[str, Any]:
+    """A round in ``results.json``: what it selected and its verification before / after fine-tuning."""
+    before, after = step["verification"], step.get("after")
+
+    def numbers(v):
+        return None if v is None else {"stable": v.stable, "pruned_stable_on_certified": v.pruned_stable_on_certified,
+                                       "return_mean": v.pruned["return_mean"],
+                                       "dense_return_mean": v.dense["return_mean"]}
+
+    return {"sparsity": step["selection"].sparsity, "found": step["selection"].found,
+            "coefficients": {g.name: float(step["selection"].coefficients[i]) for i, g in enumerate(problem.groups)},
+            "before": numbers(before), "after": numbers(after)}
+
+
+def save_model(path: Path, problem: Problem, c, tuned=None) -> tuple[Path, dict[str, int]]:
+    """Save the controller pruned with ``c`` — compensated and compacted, or ``tuned`` (``search.finetune.Finetuned``)
+    — as a pruned agent (with its plan, in the dense agent's env); returns its folder and its module widths."""
+    if tuned is None:
+        small_cfg, small = compacted_agent(problem.cfg, problem.compensated(c), problem.groups, c)
+    else:
+        small_cfg, small = tuned.cfg, tuned.params
     widths = module_widths(problem.groups.leaf_paths, [np.shape(x) for x in jax.tree_util.tree_leaves(small)])
     model_dir = save_pruned_agent(path, small_cfg, small, PruningPlan(problem.groups, tuple(float(x) for x in c)),
                                   integrator=problem.setup.env.config.integrator,

@@ -32,6 +32,9 @@ from experiments.coefficient_search import (add_search_args, build_problem, chec
                                             run_experiment, uniform_coefficients, write_outputs)
 
 
+DEFAULT_SWEEP = "0,2,4,6,8,10,12,14"
+
+
 def _fractions(text: str) -> list[float]:
     try:
         values = [float(v) / 100.0 for v in text.split(",") if v.strip()]
@@ -44,10 +47,11 @@ def _fractions(text: str) -> list[float]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = cli.parser("python -m experiments.stability_boundary", __doc__)
-    p.add_argument("--initial-coefficient", type=float, default=0.02,
-                   help="CMA-ES's starting coefficient on every searched group (default 0.02)")
-    p.add_argument("--sweep", type=_fractions, default=_fractions("0,1,2,3,4,6,8,10"),
-                   help="sparsities (%%, comma-separated) of the uniform sweep (default 0,1,2,3,4,6,8,10)")
+    p.add_argument("--initial-coefficient", type=float, default=None,
+                   help="CMA-ES's starting coefficient on every searched group (default 0.25 with compensation, "
+                        "where uniform pruning keeps the dense return up to ≈ 10 %% of TOLD; 0.02 without)")
+    p.add_argument("--sweep", type=_fractions, default=_fractions(DEFAULT_SWEEP),
+                   help=f"sparsities (%%, comma-separated) of the uniform sweep (default {DEFAULT_SWEEP})")
     add_search_args(p)
     return p
 
@@ -66,11 +70,13 @@ def uniform_sweep(args, problem) -> list[dict]:
     if not cs:
         return []
     out = evaluate_coefficients(np.stack(cs), problem.params, problem.v_variables,
-                                episode_keys(args.seed, VERIFICATION_STREAM, args.verify_episodes), problem.setup)
+                                episode_keys(args.seed, VERIFICATION_STREAM, args.verify_episodes), problem.setup,
+                                problem.compensation, problem.base)
     for i, row in enumerate(rows):
         m = controller_entry(out["aggregate"], i)
         row.update(sparsity=float(out["sparsity"][i]), stable_fraction=m["stable_fraction"],
-                   all_stable=m["all_stable"], violations=m["violations"], return_mean=m["return_mean"])
+                   all_stable=m["all_stable"], violations=m["violations"], return_mean=m["return_mean"],
+                   angle_settled_fraction=m["angle_settled_fraction"])
     return rows
 
 
@@ -96,6 +102,8 @@ def _plot_sweep(path, rows: list[dict], searched: float | None) -> None:
 
 
 def run(args) -> dict:
+    if args.initial_coefficient is None:
+        args.initial_coefficient = 0.02 if args.compensation == "none" else 0.25
     if not 0.0 <= args.initial_coefficient <= args.max_coefficient:
         raise ValueError(f"--initial-coefficient must be in [0, --max-coefficient {args.max_coefficient}], "
                          f"got {args.initial_coefficient}")
@@ -111,10 +119,10 @@ def run(args) -> dict:
                   uniform_sweep=sweep, uniform_max_stable_sparsity=max(stable_sweep) if stable_sweep else None)
     write_outputs(experiment, args)
     _plot_sweep(experiment.out / "uniform_sweep.png", sweep, result["max_stable_sparsity"])
-    print(f"{'uniform sparsity':>16} {'stable':>7} {'violations':>10} {'return':>7}")
+    print(f"{'uniform sparsity':>16} {'stable':>7} {'settled':>8} {'violations':>10} {'return':>7}")
     for r in sweep:
-        print(f"{100 * r['sparsity']:>15.2f}% {r['stable_fraction']:>7.2f} {r['violations']:>10} "
-              f"{r['return_mean']:>7.1f}")
+        print(f"{100 * r['sparsity']:>15.2f}% {r['stable_fraction']:>7.2f} {r['angle_settled_fraction']:>8.2f} "
+              f"{r['violations']:>10} {r['return_mean']:>7.1f}")
     return finish(result)
 
 

@@ -10,14 +10,17 @@ import sys
 
 import pytest
 
-EXPERIMENTS = ["evaluate", "export", "lyapunov_report", "pruning_groups", "return_bound", "sparsity_target",
-               "stability_boundary", "train_lyapunov", "train_tdmpc"]
-BENCHMARKS = ["agent_speed", "env_throughput", "latency", "lyapunov_speed", "search_throughput", "torch_reference",
-              "update_speed"]
+from compact_jax.tdmpc.checkpoint import default_checkpoint_path
+
+EXPERIMENTS = ["component_sensitivity", "evaluate", "export", "finetune", "lyapunov_report", "pruning_groups",
+               "return_bound", "sparsity_target", "stability_boundary", "train_lyapunov", "train_tdmpc"]
+BENCHMARKS = ["agent_speed", "compensation_speed", "env_throughput", "latency", "lyapunov_speed", "search_throughput",
+              "torch_reference", "update_speed"]
 COMMANDS = [f"experiments.{name}" for name in EXPERIMENTS] + [f"benchmarks.{name}" for name in BENCHMARKS]
-WITH_CHECKPOINT = ["experiments.evaluate", "experiments.lyapunov_report", "experiments.pruning_groups",
-                   "experiments.sparsity_target", "experiments.stability_boundary", "experiments.train_lyapunov",
-                   "benchmarks.latency", "benchmarks.search_throughput"]
+WITH_CHECKPOINT = ["experiments.component_sensitivity", "experiments.evaluate", "experiments.lyapunov_report",
+                   "experiments.pruning_groups", "experiments.sparsity_target", "experiments.stability_boundary",
+                   "experiments.train_lyapunov", "benchmarks.latency", "benchmarks.search_throughput",
+                   "benchmarks.compensation_speed"]
 AGENT_ARGS = {"experiments.evaluate": ["--controller", "policy"]}  # the default controller needs no agent
 
 
@@ -70,7 +73,20 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("experiments.stability_boundary", ["--latency-budget-ms", "-1", "--latency-model", "MISSING"], "must be > 0"),
     ("experiments.sparsity_target", ["--latency-budget-ms", "1", "--latency-model", "MISSING"], "no latency model"),
     ("experiments.sparsity_target", ["--latency-model", "MISSING"], "needs --latency-budget-ms"),
+    ("experiments.stability_boundary", ["--importance", "magic"], "invalid choice: 'magic'"),
+    ("experiments.stability_boundary", ["--compensation", "median"], "invalid choice: 'median'"),
+    ("experiments.stability_boundary", ["--finetune-steps", "-1"], "--finetune-steps: must be >= 0"),
+    ("experiments.stability_boundary", ["--rounds", "2"], "--rounds > 1 .* --finetune-steps"),
+    ("experiments.stability_boundary", ["--ridge", "-1"], "--ridge must be >= 0"),
+    ("experiments.sparsity_target", ["--finetune-steps", "10", "--finetune-lr", "0"], "learning_rate must be > 0"),
     ("experiments.sparsity_target", ["--target", "nan"], "band"),
+    ("experiments.finetune", [], "--model is required"),
+    ("experiments.finetune", ["--model", "MISSING"], "no pruned agent there"),
+    ("experiments.finetune", ["--model", "SHIPPED"], "without a pruning plan"),
+    ("experiments.finetune", ["--model", "MISSING", "--steps", "0"], "--steps: must be >= 1"),
+    ("experiments.component_sensitivity", ["--coefficients", "0.5,1.5"], "--coefficients"),
+    ("experiments.component_sensitivity", ["--compensations", "none,median"], "--compensations"),
+    ("experiments.component_sensitivity", ["--importance", "magic"], "invalid choice: 'magic'"),
     ("experiments.sparsity_target", ["--target", "0.9", "--preset", "tiny"], "out of reach|above --max-coefficient"),
     ("experiments.evaluate", ["--episodes", "0"], "--episodes: must be >= 1"),
     ("experiments.evaluate", ["--controller", "mpc"], "invalid choice"),
@@ -94,12 +110,15 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("benchmarks.torch_reference", ["--plan-calls", "0"], "--plan-calls: must be >= 1"),
     ("benchmarks.update_speed", ["--updates", "0"], "--updates: must be >= 1"),
     ("experiments.evaluate", ["--backend", "dm_control", "--gif"], "--gif is not supported"),
+    ("benchmarks.compensation_speed", ["--finetune-steps", "1"], "--finetune-steps: must be >= 2"),
 ])
 def test_bad_input(command, argv, message, tmp_path, capsys):
     corrupt = tmp_path / "corrupt"
     corrupt.mkdir()
     (corrupt / "metadata.json").write_text(json.dumps({"format": "compact_jax.lyapunov", "version": 1}))
-    argv = [{"CORRUPT": str(corrupt), "MISSING": str(tmp_path / "missing")}.get(a, a) for a in argv]
+    shipped = str(default_checkpoint_path())
+    argv = [{"CORRUPT": str(corrupt), "MISSING": str(tmp_path / "missing"), "SHIPPED": shipped}.get(a, a)
+            for a in argv]
     out = tmp_path / "out"
     _refused(capsys, command, ["--out", str(out), *argv], message)
     assert not out.exists(), "nothing is written for bad input"

@@ -5,6 +5,7 @@ by slicing every member).
 so concatenation offsets and flattening stride maps stay consistent; its outputs equal the masked model's (see
 ``masks.py``). It returns the smaller params and the new width of every module with a ``kernel`` (Flax ``Dense`` /
 ``Conv`` ``features``: the last axis of the kernel), which a model needs to be rebuilt at the compacted size.
+``expand`` puts compacted params back at the dense shapes (zeros where units went).
 """
 
 from __future__ import annotations
@@ -39,6 +40,35 @@ def module_widths(paths, shapes) -> dict[str, int]:
         for path, shape in zip(paths, shapes)
         if path.rpartition("/")[2] == "kernel" and len(shape)
     }
+
+
+def expand(groups: GroupSet, small, c):
+    """The inverse of ``compact``: compacted params back at the dense shapes, zeros where units were removed.
+
+    ``expand(groups, compact(groups, params, c)[0], c)`` is ``masked_params(groups, params, c)``, so a compacted
+    (e.g. fine-tuned) model can be evaluated, or pruned further, next to the dense one in the dense
+    parameterisation.
+    """
+    kept = _kept_indices(groups, c)
+    leaves = jax.tree_util.tree_leaves(small)
+    expected = compacted_shapes(groups, c)
+    if len(leaves) != len(expected):
+        raise ValueError(f"expand: {len(leaves)} leaves, the groups have {len(expected)}")
+    out = []
+    for path, leaf, shape, want in zip(groups.leaf_paths, leaves, groups.leaf_shapes, expected):
+        x = np.asarray(leaf)
+        if x.shape != want:
+            raise ValueError(f"expand: parameter {path!r} has shape {x.shape}, the plan implies {want}")
+        full = x
+        for axis, n in enumerate(shape):
+            if (path, axis) in kept and kept[(path, axis)].size != n:
+                grown = np.zeros(full.shape[:axis] + (n,) + full.shape[axis + 1:], x.dtype)
+                index = [slice(None)] * full.ndim
+                index[axis] = kept[(path, axis)]
+                grown[tuple(index)] = full
+                full = grown
+        out.append(jnp.asarray(full))
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(small), out)
 
 
 def compact(groups: GroupSet, params, c) -> tuple[object, dict[str, int]]:

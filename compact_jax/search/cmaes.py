@@ -83,14 +83,16 @@ def run_cmaes(
     checkpoint_dir: str | Path | None = None,
     resume: bool = False,
     progress: bool = True,
+    extra_settings: dict | None = None,
 ) -> SearchState:
     """Run (or, with ``resume``, continue) the search to ``config.generations``; returns its ``SearchState`` (also
     saved in ``checkpoint_dir`` after every generation).
 
     ``initial_c``: the searched groups' coefficients at which CMA's mean starts (``space.dim`` values).
+    ``extra_settings``: more of what a resumed search must share (e.g. how candidates are pruned), JSON.
     """
     mean_x = jnp.asarray(space.sample_for(initial_c))
-    settings = _settings(space, objective, config, seed, mean_x)
+    settings = {**_settings(space, objective, config, seed, mean_x), **(extra_settings or {})}
     es = CMA_ES(population_size=config.population, solution=jnp.zeros(space.dim))
     params = es.default_params.replace(std_init=config.std_init)
     k_init, key = jax.random.split(jax.random.key(seed))

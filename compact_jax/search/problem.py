@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import time
 from typing import Any
 
 import jax
@@ -23,9 +24,13 @@ from compact_jax.envs.pendulum import PendulumSwingup
 from compact_jax.lyapunov.io import load_criteria, load_lyapunov, lyapunov_path
 from compact_jax.lyapunov.metrics import StabilityCriteria
 from compact_jax.lyapunov.model import LyapunovConfig
-from compact_jax.pruning import COMPONENT, GroupSet, compacted_shapes, find_groups, rank
+from compact_jax.pruning import (COMPONENT, Calibration, Compensation, GroupSet, compacted_shapes, compensate,
+                                 find_groups, prepare, rank)
+from compact_jax.pruning.compensation import DEFAULT_RIDGE
+from compact_jax.pruning.importance import DATA_METHODS
+from compact_jax.search.calibration import CALIBRATION_STREAM, calibrate_agent
 from compact_jax.search.closed_loop import told_closed_loop_fn, told_example_inputs
-from compact_jax.search.evaluate import EvaluationSetup, evaluate_coefficients
+from compact_jax.search.evaluate import EvaluationSetup, evaluate_coefficients, population
 from compact_jax.search.space import SearchSpace
 from compact_jax.tdmpc.checkpoint import agent_env, default_checkpoint_path, load_agent
 from compact_jax.tdmpc.config import PlannerConfig, TDMPCConfig
@@ -38,7 +43,11 @@ CONTROLLER_COMPONENTS = {"policy": ("encoder", "pi"), "plan": ("encoder", "dynam
 
 @dataclasses.dataclass(frozen=True)
 class Problem:
-    """The dense agent, its V and the evaluation setup (groups, search space, env, configs, controller)."""
+    """The dense agent, its V and the evaluation setup (groups, search space, env, configs, controller), with how a
+    candidate is pruned: the ``compensation`` of the layers that read removed units (``None``: none) and the
+    ``base`` params pruned (``None``: the dense ``params``; a pruned, fine-tuned agent at the dense shapes to prune
+    it further). ``calibration``: the moments the compensation and the importance were computed from (``None`` if
+    neither needed data); ``pruning_info``: how (importance, compensation, calibration episodes, timings)."""
 
     cfg: TDMPCConfig
     params: Any
@@ -46,6 +55,10 @@ class Problem:
     v_variables: Any
     setup: EvaluationSetup
     checkpoint: str
+    compensation: Compensation | None = None
+    base: Any = None
+    calibration: Calibration | None = None
+    pruning_info: dict | None = None
 
     @property
     def groups(self) -> GroupSet:
@@ -54,6 +67,18 @@ class Problem:
     @property
     def space(self) -> SearchSpace:
         return self.setup.space
+
+    @property
+    def base_params(self):
+        return self.params if self.base is None else self.base
+
+    def pruned(self, cs):
+        """The controllers pruned with each row of ``cs`` (compensated, at the dense shapes; leading axis P)."""
+        return population(np.asarray(cs, np.float32), self.base_params, self.compensation, self.groups)
+
+    def compensated(self, c):
+        """The base params with the consumers of what ``c`` removes refit, unmasked (what ``compact`` slices)."""
+        return compensate(self.groups, self.base_params, np.asarray(c, np.float32), self.compensation)
 
 
 def searched_groups(groups: GroupSet, controller: str) -> list[str]:
@@ -72,10 +97,18 @@ def load_problem(
     max_coefficient: float = 0.95,
     planner: PlannerConfig | None = None,
     criteria: StabilityCriteria | None = None,
+    compensation: str = "none",
+    ridge: float = DEFAULT_RIDGE,
+    calibration_episodes: int = 32,
+    seed: int = 0,
+    calibrate: bool = False,
 ) -> Problem:
     """The problem of pruning the agent at ``checkpoint`` (default: the shipped one) judged by the V at
     ``lyapunov`` (default ``<checkpoint>/lyapunov``) with ``criteria`` (default: those calibrated with that V).
-    ``planner`` replaces the agent's planner of the ``plan`` controller."""
+    ``planner`` replaces the agent's planner of the ``plan`` controller. A data-driven ``importance`` or a
+    ``compensation`` other than ``"none"`` calibrates on ``calibration_episodes`` dense closed-loop episodes of the
+    seed's calibration stream (``calibration.calibrate_agent``); ``calibrate`` asks for the calibration whatever
+    needs it."""
     checkpoint = default_checkpoint_path() if checkpoint is None else checkpoint
     cfg, params = load_agent(checkpoint)
     lyap_cfg, v_variables, metadata = load_lyapunov(lyapunov if lyapunov is not None else lyapunov_path(checkpoint),
@@ -84,10 +117,47 @@ def load_problem(
     if planner is not None:
         cfg = dataclasses.replace(cfg, planner=planner)
     groups = find_groups(told_closed_loop_fn(TOLD(cfg.model)), params, *told_example_inputs(cfg.model))
-    groups = rank(groups, params, importance)
+    env = agent_env(checkpoint)
+    groups, comp, calibration, info = ranked_and_compensated(groups, params, cfg, env, controller, importance,
+                                                             compensation, ridge, calibration_episodes, seed,
+                                                             calibrate=calibrate)
     space = SearchSpace.of(groups, searched_groups(groups, controller), max_coefficient)
-    setup = EvaluationSetup(groups, space, agent_env(checkpoint), cfg, lyap_cfg, controller, criteria)
-    return Problem(cfg, params, lyap_cfg, v_variables, setup, str(checkpoint))
+    setup = EvaluationSetup(groups, space, env, cfg, lyap_cfg, controller, criteria)
+    return Problem(cfg, params, lyap_cfg, v_variables, setup, str(checkpoint), comp, None, calibration, info)
+
+
+def ranked_and_compensated(groups: GroupSet, params, cfg: TDMPCConfig, env: PendulumSwingup, controller: str,
+                           importance: str, compensation: str, ridge: float, calibration_episodes: int, seed: int,
+                           removed_first=None, calibrate: bool = False
+                           ) -> tuple[GroupSet, Compensation | None, Calibration | None, dict]:
+    """The groups ranked by ``importance`` on ``params`` and the ``compensation`` prepared for those ranks, from
+    one calibration of ``params``' closed loop when either needs data (returned too, with a summary);
+    ``removed_first``: see ``pruning.rank``."""
+    info = {"importance": importance, "compensation": compensation, "ridge": ridge, "episodes": None}
+    calibration = None
+    if calibrate or importance in DATA_METHODS or compensation != "none":
+        t0 = time.perf_counter()
+        calibration = calibrate_agent(params, groups, cfg, env, controller, seed, calibration_episodes)
+        info.update(episodes=calibration_episodes, seed_stream=CALIBRATION_STREAM,
+                    rows={c.kernel: r for c, r in zip(calibration.consumers, calibration.rows)},
+                    wall_s=round(time.perf_counter() - t0, 2))
+    t0 = time.perf_counter()
+    groups = rank(groups, params, importance, calibration=calibration, removed_first=removed_first)
+    info["rank_wall_s"] = round(time.perf_counter() - t0, 2)
+    return groups, prepare(groups, calibration, compensation, ridge), calibration, info
+
+
+def with_base(problem: Problem, base, c, importance: str, compensation: str, ridge: float,
+              calibration_episodes: int, seed: int) -> Problem:
+    """The problem of pruning ``base`` (a pruned agent with coefficients ``c``, e.g. fine-tuned, at the dense
+    shapes) further: recalibrated on its closed loop, its units re-ranked with the ones ``c`` removes first (any
+    coefficient ≥ ``c`` removes them again), judged against the same dense agent and V."""
+    groups, comp, calibration, info = ranked_and_compensated(problem.groups, base, problem.cfg, problem.setup.env,
+                                                             problem.setup.controller, importance, compensation, ridge,
+                                                             calibration_episodes, seed, removed_first=c)
+    setup = dataclasses.replace(problem.setup, groups=groups)
+    return dataclasses.replace(problem, setup=setup, compensation=comp, base=base, calibration=calibration,
+                               pruning_info=info)
 
 
 def component_params(groups: GroupSet, components, c=None) -> int:

@@ -12,7 +12,7 @@ off the episodes they were made on:
 3. ``verify`` → ``Verification``: the pick and the dense agent on other fresh starts.
 
 Each step is a pure function of the problem, the coefficients and a seed; ``judge`` is the evaluation they share
-(one vmapped call of ``evaluate_coefficients`` with the dense controller as row 0). ``search_result`` assembles the
+(one vmapped call of ``evaluate_population`` with the dense controller as row 0). ``search_result`` assembles the
 numbers of a finished experiment for ``results.json``.
 """
 
@@ -22,12 +22,13 @@ import dataclasses
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from compact_jax.lyapunov.metrics import controller_entry
 from compact_jax.pruning import removed_params, round_kept_units, sparsity
 from compact_jax.search.cmaes import SearchConfig
-from compact_jax.search.evaluate import evaluate_coefficients
+from compact_jax.search.evaluate import evaluate_population
 from compact_jax.search.objective import TARGET, Objective
 from compact_jax.search.problem import Problem, controller_sparsity, episode_keys
 from compact_jax.search.state import Candidate, SearchState
@@ -40,7 +41,7 @@ VERIFICATION_STREAM = 2
 class Judgement:
     """The dense controller and ``P`` pruned ones on the same starts: per pruned controller, the fraction of the
     episodes where V certifies the dense loop on which it is stable too (``stable_on_dense_certified``, NaN when V
-    certifies none) and its mean return; ``raw``: ``evaluate_coefficients``'s outputs, row 0 the dense one."""
+    certifies none) and its mean return; ``raw``: ``evaluate_population``'s outputs, row 0 the dense one."""
 
     stable_on_dense_certified: np.ndarray
     return_mean: np.ndarray
@@ -52,11 +53,14 @@ class Judgement:
         return np.nan_to_num(self.stable_on_dense_certified, nan=0.0)
 
 
-def judge(problem: Problem, cs, keys) -> Judgement:
-    """The dense controller and those pruned with each of the coefficient vectors ``cs`` on the episodes ``keys``."""
-    c = np.stack([np.zeros(len(problem.groups), np.float32)] + [np.asarray(ci, np.float32) for ci in cs])
-    out = jax.tree.map(np.asarray, evaluate_coefficients(c, problem.params, problem.v_variables, keys,
-                                                         problem.setup))
+def judge(problem: Problem, cs, keys, controllers=None) -> Judgement:
+    """The dense controller and those pruned with each of the coefficient vectors ``cs`` (compensated, from the
+    problem's base) on the episodes ``keys``; or, with ``controllers`` (params at the dense shapes with a leading
+    axis, e.g. fine-tuned), those."""
+    pruned = problem.pruned(np.stack([np.asarray(ci, np.float32) for ci in cs])) if controllers is None else controllers
+    both = jax.tree.map(lambda d, p: jnp.concatenate([d[None], p]), problem.params, pruned)
+    out = jax.tree.map(np.asarray, evaluate_population(both, problem.params, problem.v_variables, keys,
+                                                       problem.setup))
     stable = out["per_episode"]["stable"].astype(bool)
     certified = stable[0]
     on_certified = stable[1:, certified].mean(axis=1) if certified.any() else np.full(len(cs), np.nan)
@@ -160,9 +164,11 @@ class Verification:
                 "no_worse_than_dense": self.no_worse_than_dense}
 
 
-def verify(problem: Problem, c, seed: int, episodes: int) -> Verification:
-    """The controller pruned with ``c`` and the dense one on ``episodes`` starts of the verification stream."""
-    judgement = judge(problem, [c], episode_keys(seed, VERIFICATION_STREAM, episodes))
+def verify(problem: Problem, c, seed: int, episodes: int, controller=None) -> Verification:
+    """The controller pruned with ``c`` (or ``controller``: its params at the dense shapes, e.g. fine-tuned) and
+    the dense one on ``episodes`` starts of the verification stream."""
+    controllers = None if controller is None else jax.tree.map(lambda x: jnp.asarray(x)[None], controller)
+    judgement = judge(problem, [c], episode_keys(seed, VERIFICATION_STREAM, episodes), controllers)
     raw, kept = judgement.raw, judgement.stable_on_dense_certified[0]
     return Verification(
         episodes=episodes,

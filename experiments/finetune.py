@@ -1,0 +1,197 @@
+"""Fine-tune a pruned agent by distilling the dense one into it (COM-PACT: post-pruning fine-tuning).
+
+    python -m experiments.finetune --model runs/stability_boundary/pruned_model --out runs/finetune [--steps 1000]
+
+``--model``: a pruned agent (``pruned_model/`` of ``experiments.stability_boundary`` / ``sparsity_target``: an agent
+checkpoint with its pruning plan). The teacher is the dense agent it was cut from (recorded in the model; or
+``--teacher``). ``compact_jax.search.finetune`` distils the teacher on the states the *pruned* controller visits
+(DAgger): for ``--controller policy`` its actions (and latents), for ``plan`` every head the planner reads. The
+pruned and the fine-tuned model are verified on the same ``--verify-episodes`` fresh starts next to the dense one,
+with the teacher's Lyapunov function (judged on the starts where V certifies the dense loop, as the searches do).
+
+Writes into ``--out``: ``results.json`` (``finetune``: ``steps``, ``before`` and ``after`` verification, the loss
+log; speed), ``finetune.png`` (loss and the verified return before / after), ``model/`` (the fine-tuned pruned
+agent, loadable wherever an agent is) and ``checkpoint/`` (for ``--resume``; a resumed run equals an uninterrupted
+one, and ``--resume`` with more ``--steps`` continues it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from compact_jax.io import atomic_savefig, atomic_write_json
+from compact_jax.lyapunov.metrics import controller_entry
+from compact_jax.pruning import expand
+from compact_jax.search.compacted import load_pruned_agent, save_pruned_agent
+from compact_jax.search.evaluate import evaluate_population
+from compact_jax.search.finetune import FinetuneCheckpoint, FinetuneConfig, finetune
+from compact_jax.search.problem import CONTROLLER_COMPONENTS, Problem, episode_keys, load_problem
+from compact_jax.tdmpc.checkpoint import read_agent_info
+from experiments import cli
+
+VERIFY_STREAM = 2  # the verification starts of the searches (compact_jax.search.problem.episode_keys)
+
+
+def add_finetune_args(p) -> None:
+    """The fine-tuning flags shared by this command and the searches (``--finetune-steps`` there)."""
+    p.add_argument("--finetune-batch-size", type=int, default=FinetuneConfig.batch_size,
+                   help=f"observations per distillation step (default {FinetuneConfig.batch_size})")
+    p.add_argument("--finetune-lr", type=float, default=FinetuneConfig.learning_rate,
+                   help=f"Adam learning rate of the distillation (default {FinetuneConfig.learning_rate})")
+    p.add_argument("--finetune-collect-every", type=int, default=FinetuneConfig.collect_every,
+                   help="distillation steps between DAgger collections of the pruned controller's episodes "
+                        f"(default {FinetuneConfig.collect_every})")
+
+
+def finetune_config(args, steps: int) -> FinetuneConfig:
+    try:
+        return FinetuneConfig(steps=steps, batch_size=args.finetune_batch_size, learning_rate=args.finetune_lr,
+                              collect_every=min(args.finetune_collect_every, steps))
+    except ValueError as e:
+        raise ValueError(f"fine-tuning: {e}") from None
+
+
+def build_parser():
+    p = cli.parser("python -m experiments.finetune", __doc__)
+    cli.add_out(p, "results.json, finetune.png, model/, checkpoint/")
+    cli.add_seed(p, help="seed of the DAgger collections and the minibatches; the verification starts too")
+    p.add_argument("--model", default=None, help="the pruned agent to fine-tune (a pruned_model/ folder; required)")
+    cli.add_positive(p, "--steps", 1000, "distillation steps (>= 1; default 1000)")
+    p.add_argument("--teacher", default=None,
+                   help="the dense agent to distil (default: the one the model records it was cut from)")
+    p.add_argument("--lyapunov", default=None, help="V for the verification (default: <teacher>/lyapunov)")
+    p.add_argument("--controller", choices=sorted(CONTROLLER_COMPONENTS), default="policy",
+                   help="policy (default: distil the policy's actions) or plan (every head the planner reads)")
+    cli.add_positive(p, "--verify-episodes", 20, "fresh episodes of the before / after verification (default 20)")
+    p.add_argument("--resume", action="store_true", help="continue the fine-tuning checkpointed in OUT/checkpoint/")
+    add_finetune_args(p)
+    cli.add_no_progress(p)
+    return p
+
+
+def teacher_path(model: Path, teacher: str | None) -> Path:
+    """``--teacher``, else the dense agent the pruned model records (``ValueError`` if it is gone)."""
+    if teacher is not None:
+        return Path(teacher)
+    source = read_agent_info(model).get("pruning", {}).get("source_checkpoint")
+    if source is None or not Path(source).exists():
+        raise ValueError(f"the pruned model {cli.display_path(model)} records no dense agent that exists here "
+                         f"({source!r}); pass --teacher")
+    return Path(source)
+
+
+def verify(problem: Problem, groups, cs, smalls, keys) -> list[dict]:
+    """The dense agent and each pruned (compacted) model ``smalls[i]`` (plan coefficients ``cs[i]``) on ``keys``:
+    per pruned model its metrics, the fraction of the dense-certified episodes on which it is V-stable too and on
+    which its pole settles upright; row 0 of ``raw`` is the dense one."""
+    dense = problem.params
+    population = jax.tree.map(lambda *x: np.stack(x), dense, *[expand(groups, s, c) for s, c in zip(smalls, cs)])
+    out = jax.tree.map(np.asarray, evaluate_population(population, dense, problem.v_variables, keys, problem.setup))
+    stable = out["per_episode"]["stable"].astype(bool)
+    settled = out["per_episode"]["angle_settled"].astype(bool)
+    certified = stable[0]
+    rows = []
+    for i in range(1, len(smalls) + 1):
+        rows.append({
+            "metrics": controller_entry(out["aggregate"], i),
+            "dense": controller_entry(out["aggregate"], 0),
+            "dense_certified_episodes": int(certified.sum()),
+            "stable_on_certified": float(stable[i, certified].mean()) if certified.any() else None,
+            "settled_on_dense_settled": float(settled[i, settled[0]].mean()) if settled[0].any() else None,
+            "return_mean": float(out["aggregate"]["return_mean"][i]),
+            "dense_return_mean": float(out["aggregate"]["return_mean"][0]),
+        })
+    return rows, out
+
+
+def plot(path: Path, log: dict, before: dict, after: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_l, ax_r) = plt.subplots(1, 2, figsize=(11, 4))
+    steps = [r["step"] for r in log["rows"]]
+    for name in [k for k in log["rows"][0] if k not in ("step", "wall_s")]:
+        ax_l.semilogy(steps, [r[name] for r in log["rows"]], label=name)
+    ax_l.set(xlabel="distillation step", ylabel="loss (mean over the chunk)", title="distillation")
+    ax_l.legend()
+    labels = ["dense", "pruned", "fine-tuned"]
+    values = [before["dense_return_mean"], before["return_mean"], after["return_mean"]]
+    ax_r.bar(labels, values, color=["tab:blue", "tab:orange", "tab:green"])
+    ax_r.set(ylabel="mean return (verification episodes)", title="before / after fine-tuning")
+    fig.tight_layout()
+    atomic_savefig(fig, path)
+    plt.close(fig)
+
+
+def run(args) -> dict:
+    t_start = time.perf_counter()
+    if args.model is None:
+        raise ValueError("--model is required: the pruned agent to fine-tune (a pruned_model/ folder)")
+    model = Path(args.model)
+    if not model.exists():
+        raise FileNotFoundError(f"--model {cli.display_path(model)}: no pruned agent there")
+    small_cfg, small, plan = load_pruned_agent(model)
+    teacher = teacher_path(model, args.teacher)
+    config = finetune_config(args, args.steps)
+    problem = load_problem(teacher, args.lyapunov, args.controller)
+    if problem.groups.leaf_paths != plan.groups.leaf_paths or problem.groups.leaf_shapes != plan.groups.leaf_shapes:
+        raise ValueError(f"the pruned model {cli.display_path(model)} was not cut from {cli.display_path(teacher)}")
+    if args.resume and not (Path(args.out) / "checkpoint" / "metadata.json").is_file():
+        raise FileNotFoundError(f"--resume: no fine-tuning checkpoint in {cli.display_path(Path(args.out) / 'checkpoint')}")
+    out = cli.out_dir(args)
+    keys = episode_keys(args.seed, VERIFY_STREAM, args.verify_episodes)
+    c = np.asarray(plan.coefficients, np.float32)
+    settings = {"finetune": {k: v for k, v in dataclasses.asdict(config).items() if k != "steps"}, "seed": args.seed,
+                "controller": args.controller, "model": cli.display_path(model), "teacher": cli.display_path(teacher)}
+    ckpt = FinetuneCheckpoint(out / "checkpoint", small_cfg, problem.setup.env.config.integrator, settings)
+    if not args.resume and ckpt.exists():
+        raise ValueError(f"{cli.display_path(out / 'checkpoint')} holds a fine-tuning run; pass --resume or another --out")
+    (before,), _ = verify(problem, plan.groups, [c], [small], keys)
+    tuned, log = finetune(small_cfg, small, problem.cfg, problem.params, problem.setup.env, config,
+                          controller=args.controller, seed=args.seed, checkpoint=ckpt, resume=args.resume,
+                          progress=not args.no_progress)
+    (after,), raw = verify(problem, plan.groups, [c], [tuned], keys)
+    model_dir = save_pruned_agent(out / "model", small_cfg, tuned, plan, integrator=problem.setup.env.config.integrator,
+                                  source=cli.display_path(teacher),
+                                  info={"finetune": {"steps": config.steps, "from": cli.display_path(model)}})
+    steps_per_s = config.steps / log["wall_s"] if log["wall_s"] > 0 else None
+    result = {
+        "experiment": "finetune",
+        "seed": args.seed,
+        "controller": args.controller,
+        "model": cli.display_path(model),
+        "teacher": cli.display_path(teacher),
+        "finetune": {"steps": config.steps, "config": dataclasses.asdict(config), "before": before, "after": after,
+                     "log": log["rows"], "wall_s": log["wall_s"], "steps_per_s": steps_per_s},
+        "verification": {"episodes": args.verify_episodes, "seed_stream": VERIFY_STREAM},
+        "return_mean": after["return_mean"],
+        "dense_return_mean": after["dense_return_mean"],
+        "stable": bool(after["stable_on_certified"] is not None and after["stable_on_certified"] >= 1.0),
+        "fine_tuned_model": cli.display_path(model_dir),
+        "wall_s": round(time.perf_counter() - t_start, 1),
+    }
+    atomic_write_json(out / "results.json", result)
+    plot(out / "finetune.png", log, before, after)
+    print(f"{'controller':<11} {'return':>7} {'V-stable on dense-certified':>28} {'settled':>8}")
+    for name, row in (("dense", None), ("pruned", before), ("fine-tuned", after)):
+        if row is None:
+            print(f"{name:<11} {before['dense_return_mean']:>7.1f} {'-':>28} {'-':>8}")
+        else:
+            print(f"{name:<11} {row['return_mean']:>7.1f} {row['stable_on_certified']!s:>28} "
+                  f"{row['settled_on_dense_settled']!s:>8}")
+    print(f"{config.steps} steps, {log['wall_s']:.0f} s of fine-tuning; wrote {cli.display_path(out / 'results.json')}")
+    return result
+
+
+main = cli.command(build_parser, run)
+
+
+if __name__ == "__main__":
+    main()
