@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from compact_jax import checkpoint
-from compact_jax.pruning import COUPLING, find_groups
+from compact_jax.pruning import COUPLING, compact, find_groups
 from compact_jax.search.closed_loop import told_closed_loop_fn, told_example_inputs
 from compact_jax.search.cmaes import SearchConfig, run_cmaes
 from compact_jax.search.compacted import load_pruned_agent
 from compact_jax.search.objective import Objective
-from compact_jax.search.problem import controller_sparsity, searched_groups
+from compact_jax.search.problem import controller_sparsity, load_problem, searched_groups
 from compact_jax.search.space import SearchSpace
 from compact_jax.search.state import CHECKPOINT_DIR, HISTORY_FILE
 from compact_jax.tdmpc.config import TDMPCConfig
@@ -144,7 +144,7 @@ def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys):
     out = tmp_path / "boundary"
     result = stability_boundary.main(["--out", str(out), "--preset", "tiny", "--select-episodes", "2",
                                       "--verify-episodes", "2", "--sweep", "0,2", "--round-kept", "8",
-                                      "--no-progress"])
+                                      "--calibration-episodes", "2", "--no-progress"])
     written = json.loads((out / "results.json").read_text())
     assert written == json.loads(json.dumps(result))  # written once, complete
     assert written["experiment"] == "stability_boundary" and written["found"]
@@ -165,6 +165,14 @@ def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys):
 
     cfg, small, plan = load_pruned_agent(out / "pruned_model")  # an agent checkpoint with its plan
     assert count_params(small) == written["total_params"] - written["removed_params"]
+    # what is saved is the compensated controller (default: obs importance, lstsq refit), compacted
+    assert written["pruning"]["compensation"] == "lstsq" and written["finetune"] == {
+        "steps": 0, "before": written["verification"], "after": None}
+    problem = load_problem(controller="policy", importance="obs", compensation="lstsq", calibration_episodes=2)
+    c = np.asarray(plan.coefficients, np.float32)
+    expected, _ = compact(problem.groups, problem.compensated(c), c)
+    for a, b in zip(jax.tree.leaves(small), jax.tree.leaves(expected)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
     assert list(plan.coefficients) == pytest.approx(list(written["coefficients"].values()))
     assert dict(cfg.model.module_widths()) == written["module_widths"]
     evaluation = evaluate.main(["--controller", "policy", "--checkpoint", str(out / "pruned_model"),
