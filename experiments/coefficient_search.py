@@ -45,7 +45,7 @@ from compact_jax.io import atomic_savefig, atomic_write_json
 from compact_jax.presets import from_preset, preset_names
 from compact_jax.pruning import (COMPENSATIONS, PruningPlan, coefficients_for_sparsity, module_widths,
                                  round_kept_units)
-from compact_jax.pruning.compensation import DEFAULT_RIDGE
+from compact_jax.pruning.compensation import DEFAULT_RIDGE, compensation_error
 from compact_jax.pruning.importance import DATA_METHODS
 from compact_jax.search.cmaes import SearchConfig, run_cmaes
 from compact_jax.search.compacted import compacted_agent, save_pruned_agent
@@ -262,7 +262,7 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
         "controller": args.controller,
         "checkpoint": cli.display_path(problem.checkpoint),
         **search_result(problem, objective, config, last["search"], selection, final, certification, round_kept),
-        "pruning": problem.pruning_info,
+        "pruning": {**(problem.pruning_info or {}), "consumer_error": consumer_errors(problem, c)},
         "finetune": {"steps": args.finetune_steps, "before": before.to_dict(),
                      "after": None if after is None else after.to_dict(),
                      **({} if tuned is None else {"config": dataclasses.asdict(finetune_config(args, args.finetune_steps)),
@@ -277,6 +277,20 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
         "wall_s": round(time.perf_counter() - t_start, 1),
     }
     return Experiment(result, last["search"], objective, final, out)
+
+
+def consumer_errors(problem: Problem, c) -> dict | None:
+    """Per layer that reads a pruned unit, the relative output error the controller ``c`` leaves there, predicted
+    from the calibration moments (``pruning.compensation.compensation_error``), with the search's compensation
+    and with none: where pruning hurts, and how much the refit repairs."""
+    if problem.calibration is None:
+        return None
+    out = {}
+    for name, comp in ((problem.compensation.method if problem.compensation else "none", problem.compensation),
+                       ("none", None)):
+        errors = compensation_error(problem.groups, problem.base_params, c, problem.calibration, comp)
+        out[name] = {k: round(v, 5) for k, v in errors.items()}
+    return out
 
 
 def _rate(steps: int, wall_s: float) -> float | None:

@@ -21,21 +21,16 @@ import dataclasses
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from compact_jax.io import atomic_savefig, atomic_write_json
-from compact_jax.lyapunov.metrics import controller_entry
 from compact_jax.pruning import expand
 from compact_jax.search.compacted import load_pruned_agent, save_pruned_agent
-from compact_jax.search.evaluate import evaluate_population
 from compact_jax.search.finetune import FinetuneCheckpoint, FinetuneConfig, finetune
-from compact_jax.search.problem import CONTROLLER_COMPONENTS, Problem, episode_keys, load_problem
+from compact_jax.search.problem import CONTROLLER_COMPONENTS, load_problem
+from compact_jax.search.select import verify
 from compact_jax.tdmpc.checkpoint import read_agent_info
 from experiments import cli
-
-VERIFY_STREAM = 2  # the verification starts of the searches (compact_jax.search.problem.episode_keys)
-
 
 def add_finetune_args(p) -> None:
     """The fine-tuning flags shared by this command and the searches (``--finetune-steps`` there)."""
@@ -85,30 +80,6 @@ def teacher_path(model: Path, teacher: str | None) -> Path:
     return Path(source)
 
 
-def verify(problem: Problem, groups, cs, smalls, keys) -> list[dict]:
-    """The dense agent and each pruned (compacted) model ``smalls[i]`` (plan coefficients ``cs[i]``) on ``keys``:
-    per pruned model its metrics, the fraction of the dense-certified episodes on which it is V-stable too and on
-    which its pole settles upright; row 0 of ``raw`` is the dense one."""
-    dense = problem.params
-    population = jax.tree.map(lambda *x: np.stack(x), dense, *[expand(groups, s, c) for s, c in zip(smalls, cs)])
-    out = jax.tree.map(np.asarray, evaluate_population(population, dense, problem.v_variables, keys, problem.setup))
-    stable = out["per_episode"]["stable"].astype(bool)
-    settled = out["per_episode"]["angle_settled"].astype(bool)
-    certified = stable[0]
-    rows = []
-    for i in range(1, len(smalls) + 1):
-        rows.append({
-            "metrics": controller_entry(out["aggregate"], i),
-            "dense": controller_entry(out["aggregate"], 0),
-            "dense_certified_episodes": int(certified.sum()),
-            "stable_on_certified": float(stable[i, certified].mean()) if certified.any() else None,
-            "settled_on_dense_settled": float(settled[i, settled[0]].mean()) if settled[0].any() else None,
-            "return_mean": float(out["aggregate"]["return_mean"][i]),
-            "dense_return_mean": float(out["aggregate"]["return_mean"][0]),
-        })
-    return rows, out
-
-
 def plot(path: Path, log: dict, before: dict, after: dict) -> None:
     import matplotlib
 
@@ -122,7 +93,7 @@ def plot(path: Path, log: dict, before: dict, after: dict) -> None:
     ax_l.set(xlabel="distillation step", ylabel="loss (mean over the chunk)", title="distillation")
     ax_l.legend()
     labels = ["dense", "pruned", "fine-tuned"]
-    values = [before["dense_return_mean"], before["return_mean"], after["return_mean"]]
+    values = [before["dense"]["return_mean"], before["pruned"]["return_mean"], after["pruned"]["return_mean"]]
     ax_r.bar(labels, values, color=["tab:blue", "tab:orange", "tab:green"])
     ax_r.set(ylabel="mean return (verification episodes)", title="before / after fine-tuning")
     fig.tight_layout()
@@ -146,18 +117,17 @@ def run(args) -> dict:
     if args.resume and not (Path(args.out) / "checkpoint" / "metadata.json").is_file():
         raise FileNotFoundError(f"--resume: no fine-tuning checkpoint in {cli.display_path(Path(args.out) / 'checkpoint')}")
     out = cli.out_dir(args)
-    keys = episode_keys(args.seed, VERIFY_STREAM, args.verify_episodes)
     c = np.asarray(plan.coefficients, np.float32)
     settings = {"finetune": {k: v for k, v in dataclasses.asdict(config).items() if k != "steps"}, "seed": args.seed,
                 "controller": args.controller, "model": cli.display_path(model), "teacher": cli.display_path(teacher)}
     ckpt = FinetuneCheckpoint(out / "checkpoint", small_cfg, problem.setup.env.config.integrator, settings)
     if not args.resume and ckpt.exists():
         raise ValueError(f"{cli.display_path(out / 'checkpoint')} holds a fine-tuning run; pass --resume or another --out")
-    (before,), _ = verify(problem, plan.groups, [c], [small], keys)
+    before = verify(problem, c, args.seed, args.verify_episodes, controller=expand(plan.groups, small, c))
     tuned, log = finetune(small_cfg, small, problem.cfg, problem.params, problem.setup.env, config,
                           controller=args.controller, seed=args.seed, checkpoint=ckpt, resume=args.resume,
                           progress=not args.no_progress)
-    (after,), raw = verify(problem, plan.groups, [c], [tuned], keys)
+    after = verify(problem, c, args.seed, args.verify_episodes, controller=expand(plan.groups, tuned, c))
     model_dir = save_pruned_agent(out / "model", small_cfg, tuned, plan, integrator=problem.setup.env.config.integrator,
                                   source=cli.display_path(teacher),
                                   info={"finetune": {"steps": config.steps, "from": cli.display_path(model)}})
@@ -168,24 +138,22 @@ def run(args) -> dict:
         "controller": args.controller,
         "model": cli.display_path(model),
         "teacher": cli.display_path(teacher),
-        "finetune": {"steps": config.steps, "config": dataclasses.asdict(config), "before": before, "after": after,
-                     "log": log["rows"], "wall_s": log["wall_s"], "steps_per_s": steps_per_s},
-        "verification": {"episodes": args.verify_episodes, "seed_stream": VERIFY_STREAM},
-        "return_mean": after["return_mean"],
-        "dense_return_mean": after["dense_return_mean"],
-        "stable": bool(after["stable_on_certified"] is not None and after["stable_on_certified"] >= 1.0),
+        "finetune": {"steps": config.steps, "config": dataclasses.asdict(config), "before": before.to_dict(),
+                     "after": after.to_dict(), "log": log["rows"], "wall_s": log["wall_s"], "steps_per_s": steps_per_s},
+        "return_mean": after.pruned["return_mean"],
+        "dense_return_mean": after.dense["return_mean"],
+        "stable": after.stable,
         "fine_tuned_model": cli.display_path(model_dir),
         "wall_s": round(time.perf_counter() - t_start, 1),
     }
     atomic_write_json(out / "results.json", result)
-    plot(out / "finetune.png", log, before, after)
-    print(f"{'controller':<11} {'return':>7} {'V-stable on dense-certified':>28} {'settled':>8}")
-    for name, row in (("dense", None), ("pruned", before), ("fine-tuned", after)):
-        if row is None:
-            print(f"{name:<11} {before['dense_return_mean']:>7.1f} {'-':>28} {'-':>8}")
-        else:
-            print(f"{name:<11} {row['return_mean']:>7.1f} {row['stable_on_certified']!s:>28} "
-                  f"{row['settled_on_dense_settled']!s:>8}")
+    plot(out / "finetune.png", log, result["finetune"]["before"], result["finetune"]["after"])
+    print(f"{'controller':<11} {'return':>7} {'V-stable':>9} {'settled':>8}   (on {args.verify_episodes} verification "
+          f"episodes; V-stable on the {after.dense_certified_episodes} V certifies for the dense loop)")
+    for name, m, on_certified in (("dense", after.dense, None), ("pruned", before.pruned, before.pruned_stable_on_certified),
+                                  ("fine-tuned", after.pruned, after.pruned_stable_on_certified)):
+        stable = "-" if on_certified is None else f"{on_certified:.2f}"
+        print(f"{name:<11} {m['return_mean']:>7.1f} {stable:>9} {m['angle_settled_fraction']:>8.2f}")
     print(f"{config.steps} steps, {log['wall_s']:.0f} s of fine-tuning; wrote {cli.display_path(out / 'results.json')}")
     return result
 

@@ -95,8 +95,9 @@ def test_finetune_cli_on_the_shipped_agent(tmp_path, capsys):
     result = finetune_cli.main(argv + ["--teacher", str(default_checkpoint_path())])
     written = json.loads((out / "results.json").read_text())
     assert written["finetune"]["steps"] == 2 and {"before", "after"} <= set(written["finetune"])
-    for side in ("before", "after"):
-        assert written["finetune"][side]["dense_return_mean"] == written["dense_return_mean"]
+    for side in ("before", "after"):  # the same verification starts on both sides
+        assert written["finetune"][side]["dense"]["return_mean"] == written["dense_return_mean"]
+        assert written["finetune"][side]["episodes"] == 2
     assert (out / "finetune.png").stat().st_size > 0
     tuned_cfg, tuned, plan = load_pruned_agent(out / "model")
     assert tuned_cfg == small_cfg and plan.coefficients == tuple(map(float, c))
