@@ -94,9 +94,10 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--generations", type=int, default=None, help="CMA-ES generations (overrides preset)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per controller in the search (overrides)")
     p.add_argument("--std-init", type=float, default=None, help="CMA-ES initial step size in sample units")
-    cli.add_positive(p, "--select-episodes", 10,
+    cli.add_positive(p, "--select-episodes", 20,
                      "fresh episodes on which each generation's best feasible controller is re-judged to pick the "
-                     "result (default 10)")
+                     "result (default 20: with 10 the pick at the boundary held on only 16 of 20 verification "
+                     "episodes)")
     cli.add_positive(p, "--verify-episodes", 20,
                      "other fresh episodes on which the picked controller and the dense one are compared (default 20)")
     p.add_argument("--max-coefficient", type=float, default=0.95,

@@ -196,3 +196,29 @@ def test_rank_can_keep_removed_units_first():
     fresh = np.asarray(rank(groups, params, "activation", calibration=cal)["conv1"].rank)
     rest = np.setdiff1d(np.arange(5), gone)
     assert list(np.argsort(new[rest])) == list(np.argsort(fresh[rest]))  # the others in the method's order
+
+
+def test_told_closed_loop_compensated_and_compacted():
+    """The real TOLD at toy size, traced through its 2-step latent rollout: every head (dynamics twice, reward,
+    LayerNorm Q heads, pi) is calibrated and refit, and the compacted model is the compensated masked one."""
+    _, fn, inputs = pm.build("toy_told")
+    params = pm.init("toy_told")
+    groups = find_groups(fn, params, *inputs)
+    rng = np.random.default_rng(5)
+    obs = jnp.asarray(rng.integers(0, 256, (64, 9, 9, 3)), jnp.uint8)
+    actions = jnp.asarray(rng.uniform(-1, 1, (64, 2, 1)), jnp.float32)  # samples first, as calibrate wants
+
+    def sample_first(p, o, a):
+        return fn(p, o, jnp.swapaxes(a, 0, 1))
+
+    cal = calibrate(sample_first, params, obs, actions, groups=groups, chunk=32)
+    kernels = {c.kernel for c in cal.consumers}
+    assert {"dynamics/Dense_0/kernel", "q1/Dense_1/kernel", "pi/Dense_0/kernel"} <= kernels
+    assert cal.rows[cal.index("dynamics/Dense_0/kernel")] == 2 * 64  # applied twice per sample: both pooled
+    comp = prepare(groups, cal, "lstsq")
+    c = np.linspace(0.1, 0.6, len(groups)).astype(np.float32)
+    small, widths = compact(groups, compensate(groups, params, c, comp), c)
+    _, small_fn, _ = pm.build("toy_told", widths)
+    expected = jax.jit(sample_first)(pruned_params(groups, params, c, comp), obs, actions)
+    got = jax.jit(lambda p, o, a: small_fn(p, o, jnp.swapaxes(a, 0, 1)))(small, obs, actions)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=0, atol=1e-5)
