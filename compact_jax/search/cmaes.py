@@ -114,6 +114,7 @@ def run_cmaes(
             s, m = out["sparsity"], out["aggregate"]
             fitness = objective.fitness(s, m)
             cma, _ = tell(k_tell, x, fitness, cma, params)
+            jax.block_until_ready((out, cma))  # dispatch is asynchronous: time the generation, not its launch
             state = state.add_generation(gen, x, c, s, m, fitness, objective.feasible(s, m), objective.score(s, m),
                                          cma, time.perf_counter() - t0)
             if directory is not None:
