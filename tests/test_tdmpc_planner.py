@@ -1,13 +1,16 @@
-"""MPPI planner: ranges, warm start, preference for the better action, vmap over controllers, one compile."""
+"""MPPI planner: ranges, warm start, preference for the better action, vmap over controllers, one compile,
+bfloat16 matmuls."""
 
+import dataclasses
 from functools import partial
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from compact_jax.tdmpc.config import TDMPCConfig
-from compact_jax.tdmpc.model import init_params
+from compact_jax.tdmpc.model import TOLD, bf16_dot_general, init_params
 from compact_jax.tdmpc.planner import init_planner_state, plan, policy_action
 
 CFG = TDMPCConfig.tiny()
@@ -81,3 +84,28 @@ def test_vmap_over_environments_with_shared_params_and_policy_action():
     assert actions.shape == (4, CFG.model.action_dim) and states.mean.shape[0] == 4
     pi = policy_action(params, obs, CFG)
     assert pi.shape == (4, CFG.model.action_dim) and jnp.all(jnp.abs(pi) <= 1.0)
+
+
+
+def test_bfloat16_matmuls_round_the_mlps_operands_but_not_the_encoders():
+    x = jax.random.normal(jax.random.key(13), (4, 51))
+    w = jax.random.normal(jax.random.key(14), (51, 16))
+    rounded = x.astype(jnp.bfloat16).astype(jnp.float32) @ w.astype(jnp.bfloat16).astype(jnp.float32)
+    np.testing.assert_allclose(np.asarray(bf16_dot_general(x, w, (((1,), (0,)), ((), ())))), np.asarray(rounded),
+                               rtol=1e-6, atol=1e-6)
+    params, obs = init_params(CFG.model, jax.random.key(11)), _obs(jax.random.key(12), (2,))
+    exact, bf16 = TOLD(CFG.model), TOLD(CFG.model, matmul="bfloat16")
+    z = exact.apply(params, obs, method=TOLD.encode)
+    np.testing.assert_array_equal(np.asarray(bf16.apply(params, obs, method=TOLD.encode)), np.asarray(z))
+    a = jnp.full((2, 1), 0.3)
+    z_exact, z_bf16 = exact.apply(params, z, a, method=TOLD.next)[0], bf16.apply(params, z, a, method=TOLD.next)[0]
+    assert not np.array_equal(np.asarray(z_bf16), np.asarray(z_exact))  # the MLP's products are rounded ...
+    np.testing.assert_allclose(np.asarray(z_bf16), np.asarray(z_exact), atol=0.05)  # ... to bfloat16 only
+    cfg = CFG.replace(planner=dataclasses.replace(CFG.planner, matmul="bfloat16", horizon=3, iterations=4,
+                                                  num_samples=64, num_pi_trajs=4, num_elites=8))
+    for sign in (1.0, -1.0):  # and the planner still finds the better action
+        actions = [float(plan(_reward_is(sign), obs[0], init_planner_state(cfg), jax.random.key(k), cfg)[0][0])
+                   for k in range(3)]
+        assert sign * np.mean(actions) > 0.7, (sign, actions)
+    with pytest.raises(ValueError, match="matmul"):
+        dataclasses.replace(CFG.planner, matmul="float16")

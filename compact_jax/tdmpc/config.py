@@ -139,11 +139,18 @@ class ModelConfig:
         return size
 
 
+MATMULS = ("float32", "bfloat16")  # PlannerConfig.matmul: the planner MLPs' matrix-product precision
+
+
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
     """MPPI planning in TOLD's latent space (Hansen et al. 2022, Alg. 1 and App. B).
 
     ``num_pi_trajs`` = int(mixture_coef · num_samples) = int(0.05 · 512) = 25 trajectories come from the policy.
+    ``matmul``: the precision of the matrix products of the MLPs the planner rolls out (dynamics, reward, pi, Q;
+    not the encoder): ``"float32"`` (TD-MPC's) or ``"bfloat16"`` (both operands rounded to bfloat16, products
+    accumulated in float32 — tensor-core speed on a GPU; an option for the search, kept only where it changes no
+    stability verdict, see ``benchmarks.search_throughput``).
     """
 
     horizon: int = 5
@@ -156,8 +163,11 @@ class PlannerConfig:
     min_std: float = 0.05
     max_std: float = 2.0
     discount: float = 0.99
+    matmul: str = "float32"
 
     def __post_init__(self):
+        if self.matmul not in MATMULS:
+            raise ValueError(f"matmul must be one of {MATMULS}, got {self.matmul!r}")
         if self.horizon < 1 or self.iterations < 1:
             raise ValueError(f"horizon and iterations must be >= 1, got {self.horizon}, {self.iterations}")
         if not 1 <= self.num_elites <= self.num_samples + self.num_pi_trajs:

@@ -14,6 +14,9 @@ names (``Conv_0`` … ``Conv_3``, ``Dense_0`` … ``Dense_2``, ``LayerNorm_0``).
 exactly 1,548,360 parameters (COM-PACT, Table 1). Every layer takes its width from ``ModelConfig.width`` (the uniform
 width unless ``ModelConfig.widths`` overrides it), so a compacted model (``compacted.compacted_agent``) is a TOLD too.
 
+``TOLD(cfg, matmul="bfloat16")`` computes the MLPs' matrix products from bfloat16 operands with float32 accumulation
+(``bf16_dot_general``; the planner's option, ``PlannerConfig.matmul``); its params are the float32 model's.
+
 Initialisation is TD-MPC's ``orthogonal_init``: orthogonal weights (gain √2 for the ReLU convolutions, 1 for linear
 layers), zero biases, and zero last layers for the reward and both Q-functions.
 """
@@ -21,14 +24,16 @@ layers), zero biases, and zero last layers for the reward and both Q-functions.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from functools import partial
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 from compact_jax.layers import KeptUnitsLayerNorm
-from compact_jax.tdmpc.config import ModelConfig
+from compact_jax.tdmpc.config import MATMULS, ModelConfig
 
 _LINEAR_INIT = nn.initializers.orthogonal(1.0)
 _CONV_INIT = nn.initializers.orthogonal(math.sqrt(2.0))  # nn.init.calculate_gain("relu")
@@ -38,6 +43,21 @@ _ZERO = nn.initializers.zeros
 def _pixels(obs: jax.Array) -> jax.Array:
     """uint8 observations (..., H, W, C) → float32 images (N, H, W, C) in [0, 1]."""
     return obs.reshape((-1, *obs.shape[-3:])).astype(jnp.float32) / 255.0
+
+
+def bf16_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+    """``lax.dot_general`` with both operands rounded to bfloat16 and the products accumulated in float32 (XLA's
+    BF16_BF16_F32 dot algorithm, spelled out: XLA:CPU ignores the algorithm, so this is what every backend runs).
+    The products of two bfloat16 numbers are exact in float32, so only the rounding of the operands differs."""
+    del precision, preferred_element_type
+    return lax.dot_general(lhs.astype(jnp.bfloat16), rhs.astype(jnp.bfloat16), dimension_numbers,
+                           preferred_element_type=jnp.float32)
+
+
+def _dot_general(matmul: str) -> Callable | None:
+    if matmul not in MATMULS:
+        raise ValueError(f"matmul must be one of {MATMULS}, got {matmul!r}")
+    return None if matmul == "float32" else bf16_dot_general
 
 
 class Encoder(nn.Module):
@@ -77,13 +97,14 @@ class MLP(nn.Module):
     hidden: tuple[int, int]
     out_dim: int
     zero_last: bool = False
+    dot_general: Callable | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        x = nn.elu(nn.Dense(self.hidden[0], kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x))
-        x = nn.elu(nn.Dense(self.hidden[1], kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x))
-        last_init = _ZERO if self.zero_last else _LINEAR_INIT
-        return nn.Dense(self.out_dim, kernel_init=last_init, bias_init=_ZERO)(x)
+        dense = partial(nn.Dense, bias_init=_ZERO, dot_general=self.dot_general)
+        x = nn.elu(dense(self.hidden[0], kernel_init=_LINEAR_INIT)(x))
+        x = nn.elu(dense(self.hidden[1], kernel_init=_LINEAR_INIT)(x))
+        return dense(self.out_dim, kernel_init=_ZERO if self.zero_last else _LINEAR_INIT)(x)
 
 
 class QFunction(nn.Module):
@@ -96,13 +117,15 @@ class QFunction(nn.Module):
 
     hidden: tuple[int, int]
     eps: float
+    dot_general: Callable | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        x = nn.Dense(self.hidden[0], kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x)
+        dense = partial(nn.Dense, bias_init=_ZERO, dot_general=self.dot_general)
+        x = dense(self.hidden[0], kernel_init=_LINEAR_INIT)(x)
         x = jnp.tanh(KeptUnitsLayerNorm(epsilon=self.eps, name="LayerNorm_0")(x))
-        x = nn.elu(nn.Dense(self.hidden[1], kernel_init=_LINEAR_INIT, bias_init=_ZERO)(x))
-        return nn.Dense(1, kernel_init=_ZERO, bias_init=_ZERO)(x)[..., 0]
+        x = nn.elu(dense(self.hidden[1], kernel_init=_LINEAR_INIT)(x))
+        return dense(1, kernel_init=_ZERO)(x)[..., 0]
 
 
 def truncated_normal_action(mu: jax.Array, std: jax.Array, key: jax.Array, clip: float = 0.3) -> jax.Array:
@@ -118,22 +141,24 @@ def truncated_normal_action(mu: jax.Array, std: jax.Array, key: jax.Array, clip:
 
 
 class TOLD(nn.Module):
-    """The TOLD model; call its methods through ``model.apply(params, ..., method=TOLD.<name>)``."""
+    """The TOLD model; call its methods through ``model.apply(params, ..., method=TOLD.<name>)``. ``matmul``: the
+    precision of the MLPs' matrix products (``"float32"``, or ``"bfloat16"``: see ``bf16_dot_general``)."""
 
     cfg: ModelConfig
+    matmul: str = "float32"
 
     def setup(self):
-        c = self.cfg
+        c, dot = self.cfg, _dot_general(self.matmul)
 
         def hidden(name: str) -> tuple[int, int]:
             return c.width(f"{name}/Dense_0"), c.width(f"{name}/Dense_1")
 
         self._encoder = Encoder(c, name="encoder")
-        self._dynamics = MLP(hidden("dynamics"), c.width("dynamics/Dense_2"), name="dynamics")
-        self._reward = MLP(hidden("reward"), 1, zero_last=True, name="reward")
-        self._pi = MLP(hidden("pi"), c.action_dim, name="pi")
-        self._q1 = QFunction(hidden("q1"), c.layer_norm_eps, name="q1")
-        self._q2 = QFunction(hidden("q2"), c.layer_norm_eps, name="q2")
+        self._dynamics = MLP(hidden("dynamics"), c.width("dynamics/Dense_2"), dot_general=dot, name="dynamics")
+        self._reward = MLP(hidden("reward"), 1, zero_last=True, dot_general=dot, name="reward")
+        self._pi = MLP(hidden("pi"), c.action_dim, dot_general=dot, name="pi")
+        self._q1 = QFunction(hidden("q1"), c.layer_norm_eps, dot_general=dot, name="q1")
+        self._q2 = QFunction(hidden("q2"), c.layer_norm_eps, dot_general=dot, name="q2")
 
     def encode(self, obs: jax.Array, first_conv: jax.Array | None = None) -> jax.Array:
         """``z = h(s)``: uint8 pixels (..., 28, 28, 9) → latent (..., latent_dim, or its compacted width);

@@ -9,6 +9,8 @@ and refits the sampling distribution to the ``num_elites`` best with weights exp
 ``iterations`` rounds (mean with momentum, std clamped to [min_std, max_std]). The executed action is the first
 action of one elite drawn by weight — inside the graph (``jax.random.categorical``), so nothing syncs with the host.
 The planning mean is warm-started from the previous step's, shifted by one (``PlannerState``).
+``cfg.planner.matmul = "bfloat16"`` runs the rolled-out MLPs' matrix products from bfloat16 operands
+(``model.bf16_dot_general``).
 
 ``plan`` has no batch dimension of its own; ``jax.vmap`` it over environments (obs, state, key) and/or over a
 leading axis of ``params`` (a population of controllers). The configuration is a static argument, so a vmapped
@@ -77,7 +79,8 @@ def plan(
     Returns:
       ``action`` of shape ``(action_dim,)`` in [-1, 1] and the next ``PlannerState``.
     """
-    pc, model = cfg.planner, TOLD(cfg.model)
+    pc = cfg.planner
+    model = TOLD(cfg.model, matmul=pc.matmul)  # the encoder's products are float32 whatever pc.matmul says
     h = pc.horizon if horizon is None else horizon
     if not 1 <= h <= pc.horizon:
         raise ValueError(f"horizon must be in [1, {pc.horizon}], got {h}")
