@@ -209,8 +209,9 @@ def require_checkpoint(directory: str | Path) -> Path:
 
 
 def comparable(settings: dict) -> dict:
-    """Settings a resumed search must share: all but the number of generations (a search may be extended)."""
-    search = {k: v for k, v in settings.get("search", {}).items() if k != "generations"}
+    """Settings a resumed search must share: all but the number of generations (a search may be extended); a
+    search saved before ``SearchConfig.blocks`` existed evaluated one block."""
+    search = {"blocks": 1, **{k: v for k, v in settings.get("search", {}).items() if k != "generations"}}
     return {**settings, "search": search}
 
 
