@@ -50,7 +50,7 @@ jax.config.update("jax_cpu_enable_async_dispatch", False)
 import numpy as np  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
-from benchmarks.timing import machine_info as host_info, percentiles  # noqa: E402
+from benchmarks.timing import cpu_info, machine_info as host_info, percentiles  # noqa: E402
 from compact_jax.deploy.runtimes import (  # noqa: E402
     UnsupportedOpError,
     compile_iree,
@@ -257,21 +257,9 @@ def _wall(fn) -> float:
 
 
 def machine_info(threads: int) -> dict:
-    cpu, mhz, flags = platform.processor() or platform.machine(), None, []
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-            if line.startswith("cpu MHz") and mhz is None:
-                mhz = float(line.split(":", 1)[1])
-            if line.startswith("flags"):
-                flags = line.split(":", 1)[1].split()
-    except OSError:
-        pass
-    isa = "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else platform.machine()
+    cpu = cpu_info()
     versions = package_versions()
-    return {**host_info(), "cpu": cpu, "isa": isa, "mhz": mhz,
-            "affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+    return {**host_info(), "cpu": cpu["cpu"], "isa": cpu["isa"], "mhz": cpu["mhz"], "affinity": cpu["cores"],
             "threads": threads, "jax_threads": "XLA default (every core this process may use)",
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "python": platform.python_version(), "versions": versions}
 

@@ -1,30 +1,52 @@
 """Throughput of the coefficient search: whole CMA-ES generations on the shipped agent and its V.
 
-    python -m benchmarks.search_throughput --out benchmarks/results [--population 8 32 64] [--episodes 3]
-                                           [--generations 3] [--controller policy]
+    python -m benchmarks.search_throughput --out benchmarks/results [--controller policy|plan] [--planner full|light]
+        [--population 8 32 64] [--episodes 3] [--generations 3] [--blocks 1 2] [--matmul float32 bfloat16]
+        [--verdict-check 3]
 
 Each generation is what ``experiments.stability_boundary`` runs: evosax CMA-ES ``ask``, the population's masked
 params (``compact_jax.pruning.masked_params``), ``P × K`` closed-loop episodes of 125 steps (MJX physics + 28×28
 ray-cast frame + controller + dense reference encoder + V), the Lyapunov metrics and ``tell``; timed from the
-search's own per-generation wall clock. The first generation includes compilation and is reported apart.
-Writes ``search_throughput_<platform>.json``.
+search's own per-generation wall clock. The first generation includes compilation and is reported apart. Per row:
+controller-episodes per minute and the achieved FLOP/s against the device's peak (``benchmarks.timing.peak_flops``),
+the FLOPs counted analytically (XLA's ``cost_analysis`` counts a loop body once): per agent step the controller
+(``planner.plan_flops`` or encoder + pi) plus the reference encoder and V — matrix products only, the physics and the
+ray-cast frame not counted. ``--blocks`` (``compact_jax.search.sharding``): one block per device where there are
+that many; ``scaling`` compares each row with ``blocks = 1`` at the same population.
+
+``--matmul bfloat16`` times the planner with bfloat16 matrix products (``PlannerConfig.matmul``). It is kept only
+where it changes no verdict: ``--verdict-check K`` runs a fixed set of controllers (dense, and uniform pruning of
+the planner-only groups — dynamics, reward, Q — at 5, 10 and 20 % of TOLD) on K fresh episodes with every
+``--matmul`` and reports whether each episode's stability verdict (V-certified, and settled by angle) is the same as
+with float32 (``verdict_check.keeps_verdicts``). Writes ``search_throughput_<platform>[_<controller>].json``.
 """
 
 from __future__ import annotations
 
+import math
 import os
 
 import jax
 import numpy as np
 
-from benchmarks.timing import machine_info
+from benchmarks.timing import machine_info, peak_flops
 from compact_jax.io import atomic_write_json
+from compact_jax.pruning import coefficients_for_sparsity
 from compact_jax.search.cmaes import SearchConfig, run_cmaes
 from compact_jax.search.evaluate import make_evaluator
 from compact_jax.search.objective import Objective
-from compact_jax.search.problem import episode_keys, load_problem
+from compact_jax.search.planners import PLANNERS, agent_planner, planner_config, planner_entry, with_planner
+from compact_jax.search.problem import Problem, episode_keys, load_problem
+from compact_jax.search.select import VERIFICATION_STREAM, judge
+from compact_jax.tdmpc.config import MATMULS
+from compact_jax.tdmpc.model import forward_flops
+from compact_jax.tdmpc.planner import plan_flops
 from compact_jax.tdmpc.rollout import CONTROLLERS
 from experiments import cli
+
+STEPS = 125  # agent steps per episode
+VERDICT_GROUPS = ("dynamics/", "reward/", "q1/", "q2/")  # the groups only the planner reads
+VERDICT_SPARSITIES = (0.05, 0.10, 0.20)
 
 
 def build_parser():
@@ -33,39 +55,116 @@ def build_parser():
                      minimum=4)
     cli.add_positive(p, "--episodes", 3, "episodes K per controller (default 3, the cpu preset)")
     cli.add_positive(p, "--generations", 3, "generations per P (the first one compiles, so >= 2)", minimum=2)
+    cli.add_positive(p, "--blocks", [1], "population blocks to time, one per device where there are that many "
+                                         "(default 1)", nargs="+")
     p.add_argument("--controller", choices=CONTROLLERS, default="policy", help="the controller searched")
+    p.add_argument("--planner", choices=PLANNERS, default="full",
+                   help="with --controller plan: the agent's planner (full, default) or PlannerConfig.light()")
+    p.add_argument("--matmul", choices=MATMULS, nargs="+", default=["float32"],
+                   help="with --controller plan: the planner MLPs' matmul precisions to time (default float32)")
+    cli.add_positive(p, "--verdict-check", 0, "with --controller plan and a --matmul besides float32: episodes of "
+                                              "the fixed controllers whose verdicts each precision must keep "
+                                              "(default 0: no check)", minimum=0)
     cli.add_checkpoint(p)
     cli.add_integrator(p, agent=True)
     cli.add_seed(p)
-    cli.add_out(p, "search_throughput_<platform>.json (benchmarks/results holds the committed ones)")
+    cli.add_out(p, "search_throughput_<platform>[_plan].json (benchmarks/results holds the committed ones)")
     return p
+
+
+def episode_flops(problem: Problem) -> int:
+    """Analytic FLOPs of one closed-loop episode of ``problem``'s controller, scored by V (matrix products)."""
+    f = forward_flops(problem.cfg.model)
+    controller = plan_flops(problem.cfg) if problem.setup.controller == "plan" else f["encoder"] + f["pi"]
+    v = 2 * sum(math.prod(x.shape) for path, x in jax.tree_util.tree_leaves_with_path(problem.v_variables)
+                if "kernel" in jax.tree_util.keystr(path))
+    return STEPS * (controller + f["encoder"] + v)
+
+
+def time_generations(problem: Problem, args, population: int, blocks: int) -> dict:
+    keys = episode_keys(args.seed, 0, args.episodes)
+    evaluate = make_evaluator(problem.params, problem.v_variables, keys, problem.setup)
+    config = SearchConfig(population=population, generations=args.generations, episodes=args.episodes,
+                          blocks=blocks)
+    search = run_cmaes(evaluate, problem.space, Objective.max_sparsity(), config, args.seed,
+                       np.full(problem.space.dim, 0.02), progress=False)
+    walls = [r.wall_s for r in search.rows]
+    gen_s = float(np.median(walls[1:]))
+    episodes = population * args.episodes
+    flops = episode_flops(problem) * episodes / gen_s
+    return {"population": population, "episodes": args.episodes, "blocks": blocks,
+            "devices_used": math.gcd(blocks, len(jax.devices())), "first_generation_s": walls[0],
+            "generation_s_median": round(gen_s, 3), "controller_episodes_per_min": round(60 * episodes / gen_s, 1),
+            "controller_steps_per_s": round(STEPS * episodes / gen_s, 1), "achieved_flops": flops}
+
+
+def verdict_check(problems: dict[str, Problem], episodes: int, seed: int) -> dict:
+    """The fixed controllers on ``episodes`` fresh starts under each precision; do the verdicts match float32's?"""
+    base = problems["float32"]
+    names = [g.name for g in base.groups if g.name.startswith(VERDICT_GROUPS) and g.kind == "component"]
+    cs = [coefficients_for_sparsity(s, base.groups, which=names) for s in VERDICT_SPARSITIES]
+    keys = episode_keys(seed, VERIFICATION_STREAM, episodes)
+    runs = {m: judge(p, cs, keys).raw for m, p in problems.items()}
+    verdicts = {m: {k: np.asarray(raw["per_episode"][k]).astype(bool).tolist() for k in ("stable", "angle_settled")}
+                for m, raw in runs.items()}
+    returns = {m: np.asarray(raw["aggregate"]["return_mean"]).round(1).tolist() for m, raw in runs.items()}
+    agree = {m: verdicts[m] == verdicts["float32"] for m in problems}
+    return {"episodes": episodes, "seed_stream": VERIFICATION_STREAM, "groups": names,
+            "controllers": ["dense"] + [f"uniform {100 * s:g} %" for s in VERDICT_SPARSITIES],
+            "verdicts": verdicts, "return_mean": returns, "agrees_with_float32": agree,
+            "keeps_verdicts": all(agree.values())}
 
 
 def run(args):
     cli.agent_env(args)  # refuses an --integrator other than the agent's
+    if args.controller != "plan" and (args.matmul != ["float32"] or args.verdict_check):
+        raise ValueError("--matmul and --verdict-check apply to --controller plan")
     problem = load_problem(args.checkpoint, controller=args.controller)
+    problems = {"float32": problem}
+    if args.controller == "plan":
+        agent = agent_planner(args.checkpoint)
+        problems = {m: with_planner(problem, planner_config(args.planner, agent, m)) for m in args.matmul}
     out = cli.out_dir(args)
-    keys = episode_keys(args.seed, 0, args.episodes)
-    evaluate = make_evaluator(problem.params, problem.v_variables, keys, problem.setup)
-    rows = []
-    for n in args.population:
-        config = SearchConfig(population=n, generations=args.generations, episodes=args.episodes)
-        search = run_cmaes(evaluate, problem.space, Objective.max_sparsity(), config, args.seed,
-                           np.full(problem.space.dim, 0.02), progress=False)
-        walls = [r.wall_s for r in search.rows]
-        gen_s = float(np.median(walls[1:]))
-        rows.append({"population": n, "episodes": args.episodes, "first_generation_s": walls[0],
-                     "generation_s_median": round(gen_s, 3), "controllers_per_s": round(n / gen_s, 2),
-                     "controller_steps_per_s": round(n * args.episodes * 125 / gen_s, 1)})
+    peaks, rows = peak_flops(), []
+    for matmul, pb in problems.items():
+        for n in args.population:
+            for blocks in args.blocks:
+                row = {"matmul": matmul, **time_generations(pb, args, n, blocks)}
+                peak = peaks.get("bf16" if matmul == "bfloat16" else "fp32")
+                row["fraction_of_peak"] = None if peak is None else row["achieved_flops"] / peak
+                one = next((r for r in rows if r["matmul"] == matmul and r["population"] == n and r["blocks"] == 1),
+                           None)
+                row["scaling"] = None if one is None else row["controller_episodes_per_min"] / (
+                    one["controller_episodes_per_min"] * row["devices_used"])
+                rows.append(row)
+    check = None
+    if args.verdict_check:
+        if "float32" not in problems:
+            problems = {"float32": with_planner(problem, planner_config(args.planner, agent_planner(args.checkpoint))),
+                        **problems}
+        check = verdict_check(problems, args.verdict_check, args.seed)
     device = jax.devices()[0]
-    result = {"benchmark": "search_throughput", **machine_info(),
+    result = {"benchmark": "search_throughput", **machine_info(), "devices": len(jax.devices()),
               "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
-              "controller": args.controller, "searched_groups": list(problem.space.names), "rows": rows}
-    path = atomic_write_json(out / f"search_throughput_{device.platform}.json", result)
-    print(f"{'P':>4} {'K':>3} {'1st gen (s)':>11} {'gen (s)':>8} {'controllers/s':>13} {'ctrl-steps/s':>13}")
+              "controller": args.controller, "evaluated_with": planner_entry(next(iter(problems.values())),
+                                                                             args.planner),
+              "searched_groups": list(problem.space.names), "episode_flops": episode_flops(problem),
+              "flops_note": "per agent step: the controller (plan_flops / encoder + pi) + reference encoder + V, "
+                            "matrix products only; physics and rendering not counted",
+              "peak_flops": peaks, "rows": rows, "verdict_check": check}
+    suffix = "" if args.controller == "policy" else f"_{args.controller}"
+    path = atomic_write_json(out / f"search_throughput_{device.platform}{suffix}.json", result)
+    print(f"{'matmul':>8} {'P':>4} {'K':>3} {'blocks':>6} {'1st gen (s)':>11} {'gen (s)':>8} {'ctrl-ep/min':>11} "
+          f"{'GFLOP/s':>9} {'of peak':>8}")
     for r in rows:
-        print(f"{r['population']:>4} {r['episodes']:>3} {r['first_generation_s']:>11.1f} "
-              f"{r['generation_s_median']:>8.2f} {r['controllers_per_s']:>13.1f} {r['controller_steps_per_s']:>13,.0f}")
+        frac = "-" if r["fraction_of_peak"] is None else f"{100 * r['fraction_of_peak']:.1f}%"
+        print(f"{r['matmul']:>8} {r['population']:>4} {r['episodes']:>3} {r['blocks']:>6} "
+              f"{r['first_generation_s']:>11.1f} {r['generation_s_median']:>8.2f} "
+              f"{r['controller_episodes_per_min']:>11,.1f} {r['achieved_flops'] / 1e9:>9,.1f} {frac:>8}")
+    if check is not None:
+        print(f"verdict check ({check['episodes']} episodes of {', '.join(check['controllers'])}): "
+              + ", ".join(f"{m} {'agrees' if a else 'DIFFERS'}" for m, a in check["agrees_with_float32"].items())
+              + f" -> {'keep' if check['keeps_verdicts'] else 'do not use'} the reduced precision")
     print(f"wrote {path}")
     return result
 

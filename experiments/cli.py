@@ -18,6 +18,9 @@ be a folder — prints exactly one line ``error: ...`` on stderr and exits with 
 ``SystemExit``), with no traceback and nothing written. ``main`` checks ``--out`` before calling ``run``; ``run``
 checks the rest of its input before any expensive work and only then creates ``--out`` (``out_dir``). A command
 that ran but whose result misses its expectation exits with status 1 (e.g. a search that found nothing feasible).
+``main`` stamps ``args.started`` (``time.perf_counter()``) before ``run``: a ``--time-budget`` counts from there. A
+command that stops at its ``--time-budget`` raises ``Unfinished``: ``main`` prints its message and returns its
+result with exit status 0, nothing but the checkpoint written; the same command with ``--resume`` continues.
 
 Paths written into ``results.json`` go through ``display_path``: relative to the working directory when inside it.
 """
@@ -27,6 +30,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -50,6 +54,14 @@ class CLIError(SystemExit):
         return self.message
 
 
+class Unfinished(Exception):
+    """Work stopped at its time budget with its checkpoint written; ``result`` says how far it got."""
+
+    def __init__(self, message: str, result: dict):
+        super().__init__(message)
+        self.message, self.result = message, result
+
+
 def fail(message: str) -> CLIError:
     """Print ``error: message`` on stderr and return the ``CLIError`` to raise."""
     print(f"error: {message}", file=sys.stderr, flush=True)
@@ -70,9 +82,13 @@ def parser(prog: str, doc: str | None) -> Parser:
 def main(run: Callable[[argparse.Namespace], Any], p: argparse.ArgumentParser, argv: list[str] | None = None):
     """Parse ``argv``, check ``--out``, then ``run(args)``; bad input anywhere becomes ``error: ...`` + status 2."""
     args = p.parse_args(argv)
+    args.started = time.perf_counter()  # what a --time-budget counts from
     try:
         check_out(args.out)
         return run(args)
+    except Unfinished as e:
+        print(e.message, flush=True)
+        return e.result
     except (ValueError, OSError) as e:  # OSError: FileNotFoundError, NotADirectoryError, PermissionError, ...
         raise fail(str(e)) from None
 
@@ -130,6 +146,21 @@ def add_positive(p: argparse.ArgumentParser, flag: str, default, help: str, *, m
         return value
 
     p.add_argument(flag, type=checked, default=default, nargs=nargs, help=help)
+
+
+def percentages(flag: str) -> Callable[[str], list[float]]:
+    """The argparse type of ``flag``: comma-separated percentages in [0, 100) as fractions."""
+
+    def parse(text: str) -> list[float]:
+        try:
+            values = [float(v) / 100.0 for v in text.split(",") if v.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag} takes comma-separated percentages, got {text!r}") from None
+        if not values or not all(0.0 <= v < 1.0 for v in values):
+            raise argparse.ArgumentTypeError(f"{flag} percentages must be in [0, 100), got {text!r}")
+        return values
+
+    return parse
 
 
 # -- checks and paths --------------------------------------------------------------------------------------------

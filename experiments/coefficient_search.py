@@ -28,12 +28,22 @@ the target machine) makes a controller feasible only when its predicted latency 
 (``compact_jax.search.latency``), so the search returns the sparsest stable controller that also meets the
 budget; the saved controller is then timed (``results.json["latency"]``) and the run exits with status 1 if the
 measurement misses the budget.
+
+The planner (``--controller plan``): ``--planner`` is the one the search and the selection evaluate with (``full``:
+the agent's; ``light``: ``PlannerConfig.light()``, the CPU fallback), ``--verify-planner`` the one that verifies the
+pick beside the dense agent (default ``full``); ``results.json`` names both (``searched_with``, ``verified_with``)
+and the saved agent keeps its own planner. ``--time-budget S`` stops the search between generations before one that
+would end more than S seconds after the command started (a chunk of a long GPU search; nothing but ``search/`` is
+written, exit status 0) and the same command with ``--resume`` continues it; selection, verification and saving run
+in the call that finishes the search. ``--blocks N`` evaluates each generation's population in N blocks, one per
+device where there are N (``compact_jax.search.sharding``; the same numbers on one device with the same flag).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import fnmatch
 import time
 from pathlib import Path
 from typing import Any
@@ -53,10 +63,11 @@ from compact_jax.search.evaluate import make_evaluator
 from compact_jax.search.latency import latency_check, load_latency_model, with_predicted_latency
 from compact_jax.search.objective import TARGET, Objective
 from compact_jax.search.finetune import finetune_pruned
+from compact_jax.search.planners import PLANNERS, agent_planner, planner_config, planner_entry, with_planner
 from compact_jax.search.problem import Problem, certified_starts, load_problem, with_base
 from compact_jax.search.select import Verification, search_candidates, search_result, select_candidate, verify
 from compact_jax.search.state import SearchState, require_checkpoint
-from compact_jax.tdmpc.config import PlannerConfig
+from compact_jax.tdmpc.config import MATMULS
 from compact_jax.tdmpc.rollout import CONTROLLERS
 from experiments import cli
 from experiments.finetune import add_finetune_args, finetune_config
@@ -66,14 +77,27 @@ CANDIDATE_FACTOR = 4  # candidate starts per certified search episode
 SEARCH_IMPORTANCE = ("l2", "l1") + DATA_METHODS  # taylor needs a loss the search does not have
 
 
-def uniform_coefficients(problem: Problem, target: float) -> np.ndarray:
-    """Full coefficients: the searched groups' smallest uniform coefficient reaching sparsity ``target``, the other
-    groups 0 (ValueError if it can't)."""
-    c = coefficients_for_sparsity(target, problem.groups, which=problem.space.names)
+def uniform_coefficients(problem: Problem, target: float, names: list[str] | None = None) -> np.ndarray:
+    """Full coefficients: the smallest uniform coefficient of the groups ``names`` (default: the searched ones)
+    reaching sparsity ``target``, the other groups 0 (ValueError if it can't)."""
+    names = list(problem.space.names) if names is None else names
+    c = coefficients_for_sparsity(target, problem.groups, which=names)
     if c.max() > problem.space.max_coefficient:
-        raise ValueError(f"sparsity {100 * target:.1f} % needs a coefficient {c.max():.3f} on the searched groups "
-                         f"{list(problem.space.names)}, above --max-coefficient {problem.space.max_coefficient}")
+        raise ValueError(f"sparsity {100 * target:.1f} % needs a coefficient {c.max():.3f} on the groups {names}, "
+                         f"above --max-coefficient {problem.space.max_coefficient}")
     return c
+
+
+def matching_groups(problem: Problem, patterns: list[str] | None, flag: str) -> list[str]:
+    """The searched groups whose names match any of the shell ``patterns`` (all of them for ``None``);
+    ``ValueError`` naming ``flag`` if none does."""
+    names = list(problem.space.names)
+    if patterns is None:
+        return names
+    chosen = [n for n in names if any(fnmatch.fnmatchcase(n, p) for p in patterns)]
+    if not chosen:
+        raise ValueError(f"{flag} {' '.join(patterns)} match none of the searched groups {names}")
+    return chosen
 
 
 def add_search_args(p: argparse.ArgumentParser) -> None:
@@ -86,10 +110,23 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", choices=CONTROLLERS, default="policy",
                    help="policy (default: the policy network alone, searches the encoder and pi groups) or plan "
                         "(the MPPI planner, searches every component group; GPU-sized)")
-    p.add_argument("--planner", choices=("full", "light"), default="full",
-                   help="with --controller plan: the agent's planner or PlannerConfig.light()")
+    p.add_argument("--planner", choices=PLANNERS, default="full",
+                   help="with --controller plan: the planner of the search and the selection, the agent's (full) or "
+                        "PlannerConfig.light() (light: the CPU fallback)")
+    p.add_argument("--verify-planner", choices=PLANNERS, default="full",
+                   help="with --controller plan: the planner that verifies the pick beside the dense agent "
+                        "(default full)")
+    p.add_argument("--matmul", choices=MATMULS, default="float32",
+                   help="with --controller plan: the search planner's MLP matmuls (bfloat16: operands rounded, float32 "
+                        "accumulation; the verification always runs float32)")
     p.add_argument("--preset", choices=preset_names(SearchConfig), default="cpu",
-                   help="search size: cpu (population 32, 20 generations, 3 episodes), gpu (256, 40, 5) or tiny")
+                   help="search size: cpu (population 32, 20 generations, 3 episodes), gpu (256, 40, 5), cpu_plan "
+                        "(8, 8, 2: --planner light on a CPU), gpu_plan (128, 20, 4) or tiny")
+    p.add_argument("--time-budget", type=float, default=None,
+                   help="seconds: stop the search (checkpointed) before a generation that would end later; continue "
+                        "with --resume")
+    cli.add_positive(p, "--blocks", None, "evaluate each population in this many blocks, one per device where there "
+                                          "are that many (default 1; the same numbers on one device)")
     p.add_argument("--population", type=int, default=None, help="controllers per generation (overrides preset)")
     p.add_argument("--generations", type=int, default=None, help="CMA-ES generations (overrides preset)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per controller in the search (overrides)")
@@ -138,7 +175,8 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
 def search_config(args) -> SearchConfig:
     base = from_preset(SearchConfig, args.preset)
     overrides = {k: v for k, v in (("population", args.population), ("generations", args.generations),
-                                   ("episodes", args.episodes), ("std_init", args.std_init)) if v is not None}
+                                   ("episodes", args.episodes), ("std_init", args.std_init), ("blocks", args.blocks))
+                 if v is not None}
     return dataclasses.replace(base, **overrides)
 
 
@@ -152,6 +190,10 @@ def check_search_input(args) -> SearchConfig:
         raise ValueError(f"--ridge must be >= 0, got {args.ridge}")
     if args.finetune_steps > 0:
         finetune_config(args, args.finetune_steps)
+    if config.blocks > config.population:
+        raise ValueError(f"--blocks {config.blocks} exceeds the population {config.population}")
+    if args.time_budget is not None and not args.time_budget > 0:
+        raise ValueError(f"--time-budget must be > 0, got {args.time_budget}")
     if args.resume:
         require_checkpoint(Path(args.out) / "search")
     latency_model(args)
@@ -174,8 +216,9 @@ def latency_model(args, problem: Problem | None = None):
 
 def build_problem(args) -> Problem:
     """The dense agent, its V and the groups, after the checks that need them (``--round-groups``)."""
-    planner = PlannerConfig.light() if (args.controller == "plan" and args.planner == "light") else None
     cli.agent_env(args)  # refuses an --integrator other than the agent's
+    planner = planner_config(args.planner, agent_planner(args.checkpoint), args.matmul) if args.controller == "plan" \
+        else None
     problem = load_problem(args.checkpoint, args.lyapunov, args.controller, args.importance, args.max_coefficient,
                            planner, compensation=args.compensation, ridge=args.ridge,
                            calibration_episodes=args.calibration_episodes, seed=args.seed)
@@ -243,7 +286,8 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
     rounds = []
     for r in range(args.rounds):
         here = out if r == 0 else out / f"round_{r + 1}"
-        step = search_round(args, problem, objective, config, keys, c0, here, r, latency)
+        step = search_round(args, problem, objective, config, keys, c0, here, r, latency,
+                            started=getattr(args, "started", t_start))
         rounds.append(step)
         if r + 1 < args.rounds:
             c = step["selection"].coefficients
@@ -254,7 +298,7 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
     selection, before, tuned = last["selection"], last["verification"], last["finetuned"]
     after = last.get("after")
     c = selection.coefficients
-    model_dir, widths = save_model(out / "pruned_model", problem, c, tuned)
+    model_dir, widths = save_model(out / "pruned_model", last["verifier"], c, tuned)
     round_kept = None if args.round_kept is None else {"multiple": args.round_kept, "groups": list(args.round_groups)}
     final = before if after is None else after
     result = {
@@ -262,6 +306,8 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
         "seed": args.seed,
         "controller": args.controller,
         "checkpoint": cli.display_path(problem.checkpoint),
+        "searched_with": planner_entry(problem, args.planner),
+        "verified_with": planner_entry(last["verifier"], args.verify_planner),
         **search_result(problem, objective, config, last["search"], selection, final, certification, round_kept),
         "pruning": {**(problem.pruning_info or {}), "consumer_error": consumer_errors(problem, c)},
         "finetune": {"steps": args.finetune_steps, "before": before.to_dict(),
@@ -299,9 +345,11 @@ def _rate(steps: int, wall_s: float) -> float | None:
 
 
 def search_round(args, problem: Problem, objective: Objective, config: SearchConfig, keys, c0, here: Path,
-                 index: int, latency=None) -> dict[str, Any]:
-    """One round: search (resumed from ``here/search`` if asked and there), select, verify; with
-    ``--finetune-steps``, fine-tune the pick (checkpointed in ``here/finetune``) and verify it again."""
+                 index: int, latency=None, started: float | None = None) -> dict[str, Any]:
+    """One round: search (resumed from ``here/search`` if asked and there), select, verify (with
+    ``--verify-planner`` under ``plan``); with ``--finetune-steps``, fine-tune the pick (checkpointed in
+    ``here/finetune``) and verify it again. Raises ``cli.Unfinished`` when ``--time-budget`` (from ``started``)
+    stops the search."""
     evaluate = make_evaluator(problem.params, problem.v_variables, keys, problem.setup, problem.compensation,
                               problem.base)
     if latency is not None:
@@ -310,16 +358,21 @@ def search_round(args, problem: Problem, objective: Objective, config: SearchCon
     settings = {"pruning": {"importance": args.importance, "compensation": args.compensation, "ridge": args.ridge,
                             "calibration_episodes": args.calibration_episodes, "round": index + 1}}
     search = run_cmaes(evaluate, problem.space, objective, config, args.seed, c0, checkpoint_dir=here / "search",
-                       resume=resume, progress=not args.no_progress, extra_settings=settings)
+                       resume=resume, progress=not args.no_progress, extra_settings=settings,
+                       time_budget=args.time_budget, started=started)
+    if search.generations_done < config.generations:
+        raise unfinished(args, search, config, here)
+    verifier = verification_problem(args, problem)
     candidates = search_candidates(problem, search, args.round_kept, tuple(args.round_groups))
     selection = select_candidate(problem, objective, candidates, args.seed, args.select_episodes)
-    verification = verify(problem, selection.coefficients, args.seed, args.verify_episodes)
-    step = {"search": search, "selection": selection, "verification": verification, "finetuned": None}
+    verification = verify(verifier, selection.coefficients, args.seed, args.verify_episodes)
+    step = {"search": search, "selection": selection, "verification": verification, "finetuned": None,
+            "verifier": verifier}
     if args.finetune_steps > 0:
         tuned = finetune_pruned(problem, selection.coefficients, finetune_config(args, args.finetune_steps),
                                 args.seed, here / "finetune", resume=args.resume, progress=not args.no_progress,
                                 settings=settings)
-        step.update(finetuned=tuned, after=verify(problem, selection.coefficients, args.seed, args.verify_episodes,
+        step.update(finetuned=tuned, after=verify(verifier, selection.coefficients, args.seed, args.verify_episodes,
                                                   controller=tuned.expanded))
     return step
 
@@ -336,6 +389,23 @@ def round_summary(problem: Problem, step: dict) -> dict[str, Any]:
     return {"sparsity": step["selection"].sparsity, "found": step["selection"].found,
             "coefficients": {g.name: float(step["selection"].coefficients[i]) for i, g in enumerate(problem.groups)},
             "before": numbers(before), "after": numbers(after)}
+
+
+def verification_problem(args, problem: Problem) -> Problem:
+    """The problem that verifies the pick: ``problem`` with ``--verify-planner`` (float32) for the ``plan``
+    controller, else ``problem`` itself. Its config (the agent's own planner with ``full``) is what is saved."""
+    if args.controller != "plan":
+        return problem
+    return with_planner(problem, planner_config(args.verify_planner, agent_planner(problem.checkpoint)))
+
+
+def unfinished(args, search: SearchState, config: SearchConfig, here: Path) -> cli.Unfinished:
+    """The search in ``here`` stopped at ``--time-budget`` after ``search.generations_done`` generations."""
+    done = search.generations_done
+    message = (f"stopped at the time budget after {done} of {config.generations} generations (checkpointed in "
+               f"{cli.display_path(here / 'search')}); continue with the same command and --resume")
+    return cli.Unfinished(message, {"complete": False, "generations_done": done, "generations": config.generations,
+                                    "generation_wall_s": [r.wall_s for r in search.rows]})
 
 
 def save_model(path: Path, problem: Problem, c, tuned=None) -> tuple[Path, dict[str, int]]:

@@ -4,9 +4,11 @@
 
 No sparsity constraint: CMA-ES maximises the sparsity (removed / all 1,548,360 TOLD parameters) of controllers
 whose V decreases monotonically to ≈ 0 in every search episode, starting from ``--initial-coefficient`` on every
-searched group. Before the search, a uniform sweep — the same coefficient on every searched group at each
-``--sweep`` sparsity, like the paper's Table 3 — is scored on the verification starts, so the searched
-(non-uniform) boundary can be read against the uniform one.
+searched group. After the search, a uniform sweep — the same coefficient on every searched group at each
+``--sweep`` sparsity, like the paper's Table 3 — is scored on the verification starts with the search's planner
+(``uniform_sweep_with``), so the searched (non-uniform) boundary can be read against the uniform one (a
+``--time-budget`` chunk that stops the search runs no sweep; ``experiments.table3`` scores levels with the full
+planner).
 
 Outputs as every coefficient search (``experiments.coefficient_search``): ``results.json``, ``search/``
 (resumable), ``search_progress.png``, ``lyapunov_dense_vs_pruned.png`` and ``pruned_model/``; plus
@@ -33,16 +35,7 @@ from experiments.coefficient_search import (add_search_args, build_problem, chec
 
 
 DEFAULT_SWEEP = "0,2,4,6,8,10,12,14"
-
-
-def _fractions(text: str) -> list[float]:
-    try:
-        values = [float(v) / 100.0 for v in text.split(",") if v.strip()]
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(f"--sweep takes comma-separated percentages, got {text!r}") from e
-    if not values or not all(0.0 <= v < 1.0 for v in values):
-        raise argparse.ArgumentTypeError(f"--sweep percentages must be in [0, 100), got {text!r}")
-    return values
+_fractions = cli.percentages("--sweep")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -107,16 +100,17 @@ def run(args) -> dict:
     if not 0.0 <= args.initial_coefficient <= args.max_coefficient:
         raise ValueError(f"--initial-coefficient must be in [0, --max-coefficient {args.max_coefficient}], "
                          f"got {args.initial_coefficient}")
-    check_search_input(args)  # bad search flags, or --resume without a checkpoint, are refused before the sweep
+    check_search_input(args)  # bad search flags, or --resume without a checkpoint, are refused before any work
     problem = build_problem(args)
-    sweep = uniform_sweep(args, problem)
     experiment = run_experiment(args, Objective.max_sparsity(),
                                 lambda pb: np.full(pb.space.dim, args.initial_coefficient, np.float32),
                                 "stability_boundary", problem=problem)
+    sweep = uniform_sweep(args, problem)
     result = experiment.result
     stable_sweep = [r["sparsity"] for r in sweep if r["all_stable"]]
     result.update(max_stable_sparsity=result["sparsity"] if (result["found"] and result["stable"]) else None,
-                  uniform_sweep=sweep, uniform_max_stable_sparsity=max(stable_sweep) if stable_sweep else None)
+                  uniform_sweep=sweep, uniform_sweep_with=result["searched_with"],
+                  uniform_max_stable_sparsity=max(stable_sweep) if stable_sweep else None)
     write_outputs(experiment, args)
     _plot_sweep(experiment.out / "uniform_sweep.png", sweep, result["max_stable_sparsity"])
     print(f"{'uniform sparsity':>16} {'stable':>7} {'settled':>8} {'violations':>10} {'return':>7}")

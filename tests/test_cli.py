@@ -13,14 +13,14 @@ import pytest
 from compact_jax.tdmpc.checkpoint import default_checkpoint_path
 
 EXPERIMENTS = ["component_sensitivity", "evaluate", "export", "finetune", "lyapunov_report", "pruning_groups",
-               "return_bound", "sparsity_target", "stability_boundary", "train_lyapunov", "train_tdmpc"]
+               "return_bound", "sparsity_target", "stability_boundary", "table3", "train_lyapunov", "train_tdmpc"]
 BENCHMARKS = ["agent_speed", "compensation_speed", "env_throughput", "latency", "lyapunov_speed", "search_throughput",
               "torch_reference", "update_speed"]
 COMMANDS = [f"experiments.{name}" for name in EXPERIMENTS] + [f"benchmarks.{name}" for name in BENCHMARKS]
 WITH_CHECKPOINT = ["experiments.component_sensitivity", "experiments.evaluate", "experiments.lyapunov_report",
                    "experiments.pruning_groups", "experiments.sparsity_target", "experiments.stability_boundary",
-                   "experiments.train_lyapunov", "benchmarks.latency", "benchmarks.search_throughput",
-                   "benchmarks.compensation_speed"]
+                   "experiments.table3", "experiments.train_lyapunov", "benchmarks.latency",
+                   "benchmarks.search_throughput", "benchmarks.compensation_speed"]
 AGENT_ARGS = {"experiments.evaluate": ["--controller", "policy"]}  # the default controller needs no agent
 
 
@@ -87,6 +87,12 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("experiments.component_sensitivity", ["--coefficients", "0.5,1.5"], "--coefficients"),
     ("experiments.component_sensitivity", ["--compensations", "none,median"], "--compensations"),
     ("experiments.component_sensitivity", ["--importance", "magic"], "invalid choice: 'magic'"),
+    ("experiments.stability_boundary", ["--time-budget", "0"], "--time-budget must be > 0"),
+    ("experiments.sparsity_target", ["--preset", "tiny", "--blocks", "8"], "--blocks 8 exceeds the population 4"),
+    ("experiments.table3", ["--groups", "nothing*"], "match none of the searched groups"),
+    ("experiments.table3", ["--sparsities", "150"], r"--sparsities percentages must be in \[0, 100\)"),
+    ("experiments.table3", ["--controller", "policy", "--sparsities", "40"], "above --max-coefficient|can remove|out of reach"),
+    ("experiments.table3", ["--searched", "MISSING"], "--searched: no results file"),
     ("experiments.sparsity_target", ["--target", "0.9", "--preset", "tiny"], "out of reach|above --max-coefficient"),
     ("experiments.evaluate", ["--episodes", "0"], "--episodes: must be >= 1"),
     ("experiments.evaluate", ["--controller", "mpc"], "invalid choice"),
@@ -99,6 +105,7 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("benchmarks.env_throughput", ["--steps", "-3"], "--steps: must be >= 1"),
     ("benchmarks.search_throughput", ["--population", "2"], "--population: must be >= 4"),
     ("benchmarks.search_throughput", ["--generations", "1"], "--generations: must be >= 2"),
+    ("benchmarks.search_throughput", ["--matmul", "bfloat16"], "apply to --controller plan"),
     ("benchmarks.agent_speed", ["--plan-calls", "0"], "--plan-calls: must be >= 1"),
     ("benchmarks.lyapunov_speed", ["--episodes", "0"], "--episodes: must be >= 1"),
     ("benchmarks.latency", ["--reps", "0"], "--reps: must be >= 1"),

@@ -137,17 +137,41 @@ def test_search_resumes_exactly_and_refuses_bad_checkpoints(groups, tmp_path):
                   checkpoint_dir=tmp_path / "none", resume=True, progress=False)
 
 
+def test_a_search_stops_at_its_time_budget_and_resumes_to_the_uninterrupted_result(groups, tmp_path):
+    space = SearchSpace.of(groups)
+    evaluate, objective, c0 = _quadratic_evaluator(space, groups), Objective.max_sparsity(), np.full(space.dim, 0.1)
+    config = SearchConfig(population=8, generations=4)
+    full = run_cmaes(evaluate, space, objective, config, 5, c0, progress=False)
+    chunks, state = 0, None
+    while state is None or state.generations_done < config.generations:  # a budget no generation fits in
+        state = run_cmaes(evaluate, space, objective, config, 5, c0, checkpoint_dir=tmp_path,
+                          resume=state is not None, progress=False, time_budget=1e-9)
+        chunks += 1
+    assert chunks == config.generations  # every call runs one generation, then stops before the next
+    strip = lambda s: [dataclasses.replace(r, wall_s=0.0) for r in s.rows]  # noqa: E731
+    assert strip(state) == strip(full) and state.evaluated == full.evaluated and state.best == full.best
+    with pytest.raises(ValueError, match="other settings"):  # the blocks are a setting of the search
+        run_cmaes(evaluate, space, objective, dataclasses.replace(config, generations=5, blocks=2), 5, c0,
+                  checkpoint_dir=tmp_path, resume=True, progress=False)
+
+
 @pytest.mark.slow
 def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys):
-    """One tiny run of Experiment II through its CLI, with the deployment rounding on (the candidates' conv channels
-    rounded up to multiples of 8 before selection), and the saved pruned agent evaluated by experiments.evaluate."""
+    """One tiny run of Experiment II through its CLI in two chunks (the first stopped by its time budget after one
+    generation, the second resumed), with the deployment rounding on (the candidates' conv channels rounded up to
+    multiples of 8 before selection), and the saved pruned agent evaluated by experiments.evaluate."""
     out = tmp_path / "boundary"
-    result = stability_boundary.main(["--out", str(out), "--preset", "tiny", "--select-episodes", "2",
-                                      "--verify-episodes", "2", "--sweep", "0,2", "--round-kept", "8",
-                                      "--calibration-episodes", "2", "--no-progress"])
+    argv = ["--out", str(out), "--preset", "tiny", "--select-episodes", "2", "--verify-episodes", "2", "--sweep",
+            "0,2", "--round-kept", "8", "--calibration-episodes", "2", "--no-progress"]
+    chunk = stability_boundary.main([*argv, "--time-budget", "1e-9"])
+    assert chunk["complete"] is False and chunk["generations_done"] == 1 and chunk["generations"] == 2
+    assert sorted(p.name for p in out.iterdir()) == ["search"]  # only the checkpoint
+    result = stability_boundary.main([*argv, "--resume"])
     written = json.loads((out / "results.json").read_text())
     assert written == json.loads(json.dumps(result))  # written once, complete
     assert written["experiment"] == "stability_boundary" and written["found"]
+    assert written["searched_with"] == written["verified_with"] == {"controller": "policy"}
+    assert written["search"]["generations_done"] == 2 and written["search"]["blocks"] == 1
     assert written["stable_in_search"] and 0 < written["sparsity"] < 0.2
     assert written["verification"]["dense"]["stable_fraction"] >= 0.5
     assert [r["target"] for r in written["uniform_sweep"]] == [0.0, 0.02]
