@@ -31,7 +31,7 @@ import numpy as np
 from compact_jax.io import atomic_write_json
 from compact_jax.lyapunov.metrics import controller_entry
 from compact_jax.search.planners import PLANNERS, agent_planner, planner_config, planner_entry
-from compact_jax.search.problem import Problem, episode_keys, load_problem
+from compact_jax.search.problem import episode_keys, load_problem
 from compact_jax.search.select import VERIFICATION_STREAM, judge
 from compact_jax.tdmpc.config import MATMULS
 from compact_jax.tdmpc.rollout import CONTROLLERS
