@@ -100,6 +100,23 @@ def matching_groups(problem: Problem, patterns: list[str] | None, flag: str) -> 
     return chosen
 
 
+def add_pruning_args(p: argparse.ArgumentParser) -> None:
+    """How a controller is pruned (every CLI that prunes the way the search does): ``--importance``,
+    ``--compensation``, ``--ridge``, ``--calibration-episodes``."""
+    p.add_argument("--importance", choices=SEARCH_IMPORTANCE, default="obs",
+                   help="unit importance that orders pruning within a group: obs (default: the output error each "
+                        "removal leaves after the least-squares refit, greedy OBS on calibration data), activation, "
+                        "variance (data-driven) or l2, l1 (dense weights)")
+    p.add_argument("--compensation", choices=COMPENSATIONS, default="lstsq",
+                   help="what the layers reading a removed unit do: lstsq (default: refit their kept weights and "
+                        "bias by ridge least squares on calibration data, per candidate), mean (fold the unit's mean "
+                        "into the bias) or none (zero it)")
+    p.add_argument("--ridge", type=float, default=DEFAULT_RIDGE,
+                   help=f"ridge of the lstsq refit, relative to the mean input variance (default {DEFAULT_RIDGE})")
+    cli.add_positive(p, "--calibration-episodes", 32,
+                     "dense closed-loop episodes whose states calibrate compensation and importance (default 32)")
+
+
 def add_search_args(p: argparse.ArgumentParser) -> None:
     cli.add_out(p, "results.json, figures, search/, pruned_model/")
     cli.add_seed(p, help="seed of CMA-ES and of the episode starts")
@@ -139,18 +156,7 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
                      "other fresh episodes on which the picked controller and the dense one are compared (default 20)")
     p.add_argument("--max-coefficient", type=float, default=0.95,
                    help="largest coefficient of a searched group (default 0.95; 1 would cut all but one unit)")
-    p.add_argument("--importance", choices=SEARCH_IMPORTANCE, default="obs",
-                   help="unit importance that orders pruning within a group: obs (default: the output error each "
-                        "removal leaves after the least-squares refit, greedy OBS on calibration data), activation, "
-                        "variance (data-driven) or l2, l1 (dense weights)")
-    p.add_argument("--compensation", choices=COMPENSATIONS, default="lstsq",
-                   help="what the layers reading a removed unit do: lstsq (default: refit their kept weights and "
-                        "bias by ridge least squares on calibration data, per candidate), mean (fold the unit's mean "
-                        "into the bias) or none (zero it)")
-    p.add_argument("--ridge", type=float, default=DEFAULT_RIDGE,
-                   help=f"ridge of the lstsq refit, relative to the mean input variance (default {DEFAULT_RIDGE})")
-    cli.add_positive(p, "--calibration-episodes", 32,
-                     "dense closed-loop episodes whose states calibrate compensation and importance (default 32)")
+    add_pruning_args(p)
     cli.add_positive(p, "--finetune-steps", 0,
                      "distil the dense agent into the selected controller for this many steps before its "
                      "verification (DAgger, experiments.finetune; default 0: no fine-tuning)", minimum=0)

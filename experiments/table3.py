@@ -7,7 +7,9 @@ and V(t) along the episodes at each level.
 
 Each level prunes the ``--groups`` (shell patterns of group names; default every group the controller's search
 sets) with one uniform coefficient, the smallest that reaches the level (``coefficient_search.uniform_coefficients``,
-as Experiment II's uniform sweep), and runs that controller and the dense one on
+as Experiment II's uniform sweep), pruned the way the searches prune (``--compensation``, default lstsq, and
+``--importance``, default obs, calibrated on ``--calibration-episodes`` dense episodes), and runs that controller and
+the dense one on
 ``--episodes`` fresh starts of the verification stream (one vmapped closed-loop call, the dense controller first;
 ``--planner full``, the agent's planner, by default). A level is ``stable`` when the controller is V-certified in
 every episode in which V certifies the dense one. ``--searched`` adds the controllers that coefficient searches
@@ -30,13 +32,14 @@ import numpy as np
 
 from compact_jax.io import atomic_write_json
 from compact_jax.lyapunov.metrics import controller_entry
+from compact_jax.pruning import sparsity
 from compact_jax.search.planners import PLANNERS, agent_planner, planner_config, planner_entry
 from compact_jax.search.problem import episode_keys, load_problem
 from compact_jax.search.select import VERIFICATION_STREAM, judge
 from compact_jax.tdmpc.config import MATMULS
 from compact_jax.tdmpc.rollout import CONTROLLERS
 from experiments import cli
-from experiments.coefficient_search import matching_groups, uniform_coefficients
+from experiments.coefficient_search import add_pruning_args, matching_groups, uniform_coefficients
 from experiments.plots import plot_v_traces
 
 DEFAULT_SPARSITIES = "0,5,10,15,20,30"
@@ -65,8 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     cli.add_positive(p, "--episodes", 5, "fresh episodes per level (default 5)")
     p.add_argument("--max-coefficient", type=float, default=0.95,
                    help="largest coefficient a level may need (default 0.95)")
-    p.add_argument("--importance", choices=("l2", "l1"), default="l2",
-                   help="unit importance on the dense weights that orders pruning within a group (default l2)")
+    add_pruning_args(p)
     return p
 
 
@@ -98,7 +100,8 @@ def run(args) -> dict:
     planner = planner_config(args.planner, agent_planner(args.checkpoint), args.matmul) \
         if args.controller == "plan" else None
     problem = load_problem(args.checkpoint, args.lyapunov, args.controller, args.importance, args.max_coefficient,
-                           planner)
+                           planner, compensation=args.compensation, ridge=args.ridge,
+                           calibration_episodes=args.calibration_episodes, seed=args.seed)
     names = matching_groups(problem, args.groups, "--groups")
     pruned_targets = [t for t in targets if t > 0]
     cs = [uniform_coefficients(problem, t, names) for t in pruned_targets]
@@ -106,7 +109,7 @@ def run(args) -> dict:
     out = cli.out_dir(args)
 
     judgement = judge(problem, cs, episode_keys(args.seed, VERIFICATION_STREAM, args.episodes))
-    raw = judgement.raw
+    raw = {**judgement.raw, "sparsity": [0.0] + [float(sparsity(problem.groups, problem.params, c)) for c in cs]}
     certified = np.asarray(raw["per_episode"]["stable"][0]).astype(bool)
     levels = [(0.0, np.zeros(len(problem.groups), np.float32), 0)] + [(t, c, i + 1) for i, (t, c) in
                                                                       enumerate(zip(pruned_targets, cs))]
@@ -132,6 +135,7 @@ def run(args) -> dict:
         "checkpoint": cli.display_path(problem.checkpoint), "evaluated_with": planner_entry(problem, args.planner),
         "episodes": args.episodes, "seed_stream": VERIFICATION_STREAM,
         "dense_certified_episodes": int(certified.sum()), "uniform_groups": names, "importance": args.importance,
+        "compensation": args.compensation,
         "rows": rows, "searched_rows": extra, "table": table,
         "uniform_max_stable_sparsity": max(stable_levels) if stable_levels else None,
         "wall_s": round(time.perf_counter() - started, 1),

@@ -20,7 +20,7 @@ from compact_jax.search.space import SearchSpace
 from compact_jax.search.state import CHECKPOINT_DIR, HISTORY_FILE
 from compact_jax.tdmpc.config import TDMPCConfig
 from compact_jax.tdmpc.model import TOLD, count_params, init_params
-from experiments import evaluate, stability_boundary
+from experiments import evaluate, stability_boundary, table3
 
 CFG = TDMPCConfig.tiny().model
 
@@ -198,6 +198,20 @@ def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys):
     for a, b in zip(jax.tree.leaves(small), jax.tree.leaves(expected)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
     assert list(plan.coefficients) == pytest.approx(list(written["coefficients"].values()))
+
+    # Table 3 of the same agent: the uniform levels pruned as the search prunes, plus the searched controller
+    t3 = table3.main(["--out", str(tmp_path / "t3"), "--controller", "policy", "--sparsities", "0,2", "--episodes", "2",
+                      "--calibration-episodes", "2", "--searched", str(out / "results.json")])
+    rows = json.loads((tmp_path / "t3" / "table3.json").read_text())["rows"]
+    assert [r["sparsity"] for r in rows] == sorted(r["sparsity"] for r in rows)
+    by_source = {r["source"]: r for r in rows}
+    assert sorted(by_source) == ["dense", "searched (stability_boundary)", "uniform"]
+    assert by_source["dense"]["sparsity"] == 0.0 and by_source["dense"]["stable"]
+    assert by_source["uniform"]["sparsity"] == pytest.approx(0.02, abs=0.002)
+    searched_row = by_source["searched (stability_boundary)"]
+    assert searched_row["sparsity"] == written["sparsity"] and searched_row["return_mean"] == written["return_mean"]
+    assert t3["compensation"] == "lstsq"
+    assert (tmp_path / "t3" / "lyapunov_by_sparsity.png").stat().st_size > 0
     assert dict(cfg.model.module_widths()) == written["module_widths"]
     evaluation = evaluate.main(["--controller", "policy", "--checkpoint", str(out / "pruned_model"),
                                 "--episodes", "1", "--batch", "1", "--out", str(tmp_path / "eval"), "--no-progress"])
