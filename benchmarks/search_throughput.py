@@ -4,8 +4,9 @@
         [--population 8 32 64] [--episodes 3] [--generations 3] [--blocks 1 2] [--matmul float32 bfloat16]
         [--verdict-check 3]
 
-Each generation is what ``experiments.stability_boundary`` runs: evosax CMA-ES ``ask``, the population's masked
-params (``compact_jax.pruning.masked_params``), ``P × K`` closed-loop episodes of 125 steps (MJX physics + 28×28
+Each generation is what ``experiments.stability_boundary --compensation none`` runs (the searches' default per-candidate
+lstsq refit adds its own cost, timed by ``benchmarks.compensation_speed``): evosax CMA-ES ``ask``, the population's
+masked params (``compact_jax.pruning.masked_params``), ``P × K`` closed-loop episodes of 125 steps (MJX physics + 28×28
 ray-cast frame + controller + dense reference encoder + V), the Lyapunov metrics and ``tell``; timed from the
 search's own per-generation wall clock. The first generation includes compilation and is reported apart. Per row:
 controller-episodes per minute and the achieved FLOP/s against the device's peak (``benchmarks.timing.peak_flops``),

@@ -66,7 +66,7 @@ from compact_jax.search.finetune import finetune_pruned
 from compact_jax.search.planners import PLANNERS, agent_planner, planner_config, planner_entry, with_planner
 from compact_jax.search.problem import Problem, certified_starts, load_problem, with_base
 from compact_jax.search.select import Verification, search_candidates, search_result, select_candidate, verify
-from compact_jax.search.state import SearchState, require_checkpoint
+from compact_jax.search.state import CHECKPOINT_DIR, SearchState, require_checkpoint
 from compact_jax.tdmpc.config import MATMULS
 from compact_jax.tdmpc.rollout import CONTROLLERS
 from experiments import cli
@@ -158,8 +158,8 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
                    help="largest coefficient of a searched group (default 0.95; 1 would cut all but one unit)")
     add_pruning_args(p)
     cli.add_positive(p, "--finetune-steps", 0,
-                     "distil the dense agent into the selected controller for this many steps before its "
-                     "verification (DAgger, experiments.finetune; default 0: no fine-tuning)", minimum=0)
+                     "distil the dense agent into the selected controller for this many steps, verified before "
+                     "and after (DAgger, experiments.finetune; default 0: no fine-tuning)", minimum=0)
     cli.add_positive(p, "--rounds", 1,
                      "iterative pruning: search, fine-tune the selected controller, search again on top of it, "
                      "this many times (needs --finetune-steps > 0; default 1)")
@@ -196,6 +196,8 @@ def check_search_input(args) -> SearchConfig:
         raise ValueError(f"--ridge must be >= 0, got {args.ridge}")
     if args.finetune_steps > 0:
         finetune_config(args, args.finetune_steps)
+    if args.controller != "plan" and (args.planner, args.verify_planner, args.matmul) != ("full", "full", "float32"):
+        raise ValueError("--planner, --verify-planner and --matmul need --controller plan")
     if config.blocks > config.population:
         raise ValueError(f"--blocks {config.blocks} exceeds the population {config.population}")
     if args.time_budget is not None and not args.time_budget > 0:
@@ -360,7 +362,7 @@ def search_round(args, problem: Problem, objective: Objective, config: SearchCon
                               problem.base)
     if latency is not None:
         evaluate = with_predicted_latency(evaluate, latency, problem.groups)
-    resume = args.resume and (here / "search").exists()
+    resume = args.resume and (here / "search" / CHECKPOINT_DIR).is_dir()
     settings = {"pruning": {"importance": args.importance, "compensation": args.compensation, "ridge": args.ridge,
                             "calibration_episodes": args.calibration_episodes, "round": index + 1}}
     search = run_cmaes(evaluate, problem.space, objective, config, args.seed, c0, checkpoint_dir=here / "search",
@@ -416,11 +418,14 @@ def unfinished(args, search: SearchState, config: SearchConfig, here: Path) -> c
 
 def save_model(path: Path, problem: Problem, c, tuned=None) -> tuple[Path, dict[str, int]]:
     """Save the controller pruned with ``c`` — compensated and compacted, or ``tuned`` (``search.finetune.Finetuned``)
-    — as a pruned agent (with its plan, in the dense agent's env); returns its folder and its module widths."""
+    — as a pruned agent (with its plan and the dense agent's own planner, in the dense agent's env); returns its
+    folder and its module widths."""
     if tuned is None:
         small_cfg, small = compacted_agent(problem.cfg, problem.compensated(c), problem.groups, c)
     else:
         small_cfg, small = tuned.cfg, tuned.params
+    # whatever planner searched or verified, the saved agent plans as the dense agent does
+    small_cfg = dataclasses.replace(small_cfg, planner=agent_planner(problem.checkpoint))
     widths = module_widths(problem.groups.leaf_paths, [np.shape(x) for x in jax.tree_util.tree_leaves(small)])
     model_dir = save_pruned_agent(path, small_cfg, small, PruningPlan(problem.groups, tuple(float(x) for x in c)),
                                   integrator=problem.setup.env.config.integrator,

@@ -34,7 +34,7 @@ from compact_jax.io import atomic_write_json
 from compact_jax.lyapunov.metrics import controller_entry
 from compact_jax.pruning import sparsity
 from compact_jax.search.planners import PLANNERS, agent_planner, planner_config, planner_entry
-from compact_jax.search.problem import episode_keys, load_problem
+from compact_jax.search.problem import Problem, episode_keys, load_problem
 from compact_jax.search.select import VERIFICATION_STREAM, judge
 from compact_jax.tdmpc.config import MATMULS
 from compact_jax.tdmpc.rollout import CONTROLLERS
@@ -96,6 +96,9 @@ def searched_rows(paths: list[str], problem: Problem) -> list[dict]:
 def run(args) -> dict:
     started = time.perf_counter()
     targets = sorted(set(args.sparsities))
+    pruned_targets = [t for t in targets if t > 0]
+    if not pruned_targets:
+        raise ValueError("--sparsities needs at least one level above 0 (the dense controller always runs)")
     cli.agent_env(args)  # refuses an --integrator other than the agent's
     planner = planner_config(args.planner, agent_planner(args.checkpoint), args.matmul) \
         if args.controller == "plan" else None
@@ -103,7 +106,6 @@ def run(args) -> dict:
                            planner, compensation=args.compensation, ridge=args.ridge,
                            calibration_episodes=args.calibration_episodes, seed=args.seed)
     names = matching_groups(problem, args.groups, "--groups")
-    pruned_targets = [t for t in targets if t > 0]
     cs = [uniform_coefficients(problem, t, names) for t in pruned_targets]
     extra = searched_rows(args.searched, problem)
     out = cli.out_dir(args)

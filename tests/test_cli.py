@@ -93,6 +93,8 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("experiments.table3", ["--sparsities", "150"], r"--sparsities percentages must be in \[0, 100\)"),
     ("experiments.table3", ["--controller", "policy", "--sparsities", "40"], "above --max-coefficient|can remove|out of reach"),
     ("experiments.table3", ["--searched", "MISSING"], "--searched: no results file"),
+    ("experiments.table3", ["--sparsities", "0"], "at least one level above 0"),
+    ("experiments.stability_boundary", ["--planner", "light"], "need --controller plan"),
     ("experiments.sparsity_target", ["--target", "0.9", "--preset", "tiny"], "out of reach|above --max-coefficient"),
     ("experiments.evaluate", ["--episodes", "0"], "--episodes: must be >= 1"),
     ("experiments.evaluate", ["--controller", "mpc"], "invalid choice"),

@@ -26,7 +26,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import defaultdict
-from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp

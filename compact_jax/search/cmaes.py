@@ -117,8 +117,7 @@ def run_cmaes(
     ``extra_settings``: more of what a resumed search must share (e.g. how candidates are pruned), JSON.
     ``time_budget``: seconds from ``started`` (a ``time.perf_counter()``, default now): stop before a generation
     that would likely end later (1.5 × the slowest one of this call after its first, which compiles; at least one
-    generation runs), with fewer
-    than ``config.generations`` done (``SearchState.generations_done``); continue with ``resume=True``.
+    generation runs), with fewer than ``config.generations`` done (``SearchState.generations_done``); continue with ``resume=True``.
     ``devices``: those the ``config.blocks`` blocks are spread over (default ``jax.devices()``).
     """
     started = time.perf_counter() if started is None else started
