@@ -326,7 +326,7 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
         "rounds": [round_summary(problem, rd) for rd in rounds],
         "module_widths": widths,
         "pruned_model": cli.display_path(model_dir),
-        "latency": None if latency is None else latency_check(problem.cfg, problem.params, problem.groups,
+        "latency": None if latency is None else latency_check(saved_cfg(problem), problem.params, problem.groups,
                                                               selection.coefficients, args.controller, latency,
                                                               args.latency_budget_ms),
         "wall_s": round(time.perf_counter() - t_start, 1),
@@ -416,6 +416,11 @@ def unfinished(args, search: SearchState, config: SearchConfig, here: Path) -> c
                                     "generation_wall_s": [r.wall_s for r in search.rows]})
 
 
+def saved_cfg(problem: Problem):
+    """The config the saved agent plans with: whatever planner searched or verified, the dense agent's own."""
+    return dataclasses.replace(problem.cfg, planner=agent_planner(problem.checkpoint))
+
+
 def save_model(path: Path, problem: Problem, c, tuned=None) -> tuple[Path, dict[str, int]]:
     """Save the controller pruned with ``c`` — compensated and compacted, or ``tuned`` (``search.finetune.Finetuned``)
     — as a pruned agent (with its plan and the dense agent's own planner, in the dense agent's env); returns its
@@ -424,8 +429,7 @@ def save_model(path: Path, problem: Problem, c, tuned=None) -> tuple[Path, dict[
         small_cfg, small = compacted_agent(problem.cfg, problem.compensated(c), problem.groups, c)
     else:
         small_cfg, small = tuned.cfg, tuned.params
-    # whatever planner searched or verified, the saved agent plans as the dense agent does
-    small_cfg = dataclasses.replace(small_cfg, planner=agent_planner(problem.checkpoint))
+    small_cfg = dataclasses.replace(small_cfg, planner=saved_cfg(problem).planner)
     widths = module_widths(problem.groups.leaf_paths, [np.shape(x) for x in jax.tree_util.tree_leaves(small)])
     model_dir = save_pruned_agent(path, small_cfg, small, PruningPlan(problem.groups, tuple(float(x) for x in c)),
                                   integrator=problem.setup.env.config.integrator,
