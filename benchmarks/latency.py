@@ -1,14 +1,15 @@
 """Batch-1 latency of dense and compacted TD-MPC controllers on every deployment runtime, beside their FLOPs.
 
     python -m benchmarks.latency --out benchmarks/results/latency [--models RUN/pruned_model ...] [--reps 200]
-                                 [--sparsities 20 40] [--round-kept 8] [--controllers policy plan]
+                                 [--sparsities 20 40] [--round-kept 16] [--controllers policy plan]
                                  [--runtimes jax onnxruntime iree torch] [--plan-reps 20] [--checkpoint PATH]
 
 Controllers: the dense agent (``--checkpoint``, default the shipped one), the agent compacted at each
 ``--sparsities`` target (COM-PACT's uniform coefficient over the component groups, the latent coupling group kept;
-``coefficients_for_sparsity``) — each also with the kept units of ``--round-groups`` (default the conv channels)
-rounded up to a multiple of ``--round-kept`` (``pruning.round_kept_units``: XLA:CPU's convolutions are much slower
-at odd channel counts, IREE's matmuls at odd widths) — and every saved model of ``--models`` (any agent
+``coefficients_for_sparsity``) — each also with hardware-friendly widths: the kept units of ``--round-groups``
+(default all component groups) rounded to the nearest multiple of ``--round-kept`` (``pruning.round_kept_units``: XLA:CPU's
+convolutions are much slower at odd channel counts, its GEMMs at widths off its tiles: 537 × 388 × 388 ran at 183
+GFLOP/s here, 537 × 384 × 384 at 225) — and every saved model of ``--models`` (any agent
 checkpoint folder, e.g. an experiment's ``pruned_model/``). Each controller's step function
 (``compact_jax.tdmpc.controller``; policy ``obs -> action``, plan one MPPI step) runs on
 
@@ -37,6 +38,7 @@ projected latency on embedded CPUs) and prints the tables.
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import os
 import platform
 import time
@@ -159,12 +161,16 @@ def build_variants(args) -> tuple[list[Variant], object, object]:
     for target in args.sparsities:
         c = coefficients_for_sparsity(target / 100.0, groups, component)
         cs = [(None, c)]
-        if args.round_kept:
-            cs.append((args.round_kept, round_kept_units(groups, c, args.round_kept, tuple(args.round_groups))))
+        if args.round_kept:  # the component groups only: the latent coupling group stays whole, as in the sweep
+            rounded = tuple(n for n in component if any(fnmatch.fnmatchcase(n, p) for p in args.round_groups))
+            if not rounded:
+                raise ValueError(f"--round-groups {' '.join(args.round_groups)} match none of the component groups "
+                                 f"{component}")
+            cs.append((args.round_kept, round_kept_units(groups, c, args.round_kept, rounded, mode="nearest")))
         for rounded, coeffs in cs:
             small_cfg, small = compacted_agent(cfg, params, groups, coeffs)
             s = 1.0 - count_params(small) / dense_params
-            label = f"uniform {target:g}%" + (f", kept x{rounded}" if rounded else "")
+            label = f"uniform {target:g}%" + (f", widths x{rounded}" if rounded else "")
             variants.append(Variant(label, "compacted", small_cfg, small, s, f"sweep {target:g}%", rounded,
                                     {"widths": dict(small_cfg.model.widths)}))
     for path in args.models:
@@ -379,12 +385,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sparsities", type=float, nargs="*", default=[20.0, 40.0],
                    help="sweep: target sparsities (percent of all parameters, component groups) to compact the "
                         "dense agent at")
-    p.add_argument("--round-kept", type=int, default=8,
-                   help="also time each sweep controller with the kept units of --round-groups rounded up to a "
-                        "multiple of this (default 8: at 40 %% the convs keep 24 of 32 channels, where 16 would "
-                        "round them back to 32; 0: don't)")
-    p.add_argument("--round-groups", nargs="+", default=["encoder/Conv_*"],
-                   help="shell patterns of the groups --round-kept rounds (default: the encoder convs; '*': all)")
+    p.add_argument("--round-kept", type=int, default=16,
+                   help="also time each sweep controller with hardware-friendly widths: the kept units of "
+                        "--round-groups rounded to the nearest multiple of this (default 16: at 40 %% the MLPs keep "
+                        "384 of 512 units instead of 388 and the convs 32 channels instead of 25; 0: don't)")
+    p.add_argument("--round-groups", nargs="+", default=["*"],
+                   help="shell patterns of the component groups --round-kept rounds (default '*': all of them; "
+                        "e.g. 'encoder/Conv_*'; the latent coupling group is never rounded)")
     p.add_argument("--controllers", nargs="+", choices=CONTROLLERS, default=list(CONTROLLERS),
                    help="controller kinds to time")
     p.add_argument("--runtimes", nargs="+", choices=RUNTIMES, default=list(RUNTIMES),

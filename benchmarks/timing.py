@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import platform
+import time
 from pathlib import Path
 
 import jax
@@ -63,6 +64,18 @@ def peak_flops() -> dict:
     fp32 = info["cores"] * per_cycle * info["mhz"] * 1e6
     return {"fp32": fp32, "bf16": fp32,
             "source": f"{info['cores']} cores x {per_cycle} FLOP/cycle ({info['isa']}) x {info['mhz']:.0f} MHz"}
+
+
+def time_calls(fn, calls: int, warmup: int) -> list[float]:
+    """Wall seconds of each of ``calls`` calls of ``fn()``, after ``warmup`` untimed ones."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(calls):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return times
 
 
 def percentiles(times_s, scale: float, qs: tuple[int, ...] = (50, 90)) -> dict[str, float]:

@@ -16,24 +16,12 @@ Writes ``torch_reference_cpu.json`` and prints a table.
 from __future__ import annotations
 
 import os
-import time
 
 import numpy as np
 
-from benchmarks.timing import percentiles
+from benchmarks.timing import percentiles, time_calls
 from compact_jax.io import atomic_write_json
 from experiments import cli
-
-
-def _time_calls(fn, calls: int, warmup: int) -> list[float]:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(calls):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return times
 
 
 def build_told(torch):
@@ -159,19 +147,19 @@ def run(args):
         i = next(calls)
         plan(obs[i % 8], t0=i == 0).numpy()
 
-    plan_ms = percentiles(_time_calls(plan_once, args.plan_calls, 5), 1e3)
+    plan_ms = percentiles(time_calls(plan_once, args.plan_calls, 5), 1e3)
 
     @torch.no_grad()
     def policy_once():
         model.pi(model.h(obs[0].unsqueeze(0))).numpy()
 
-    policy_us = percentiles(_time_calls(policy_once, args.policy_calls, 50), 1e6)
+    policy_us = percentiles(time_calls(policy_once, args.policy_calls, 50), 1e6)
 
     x_t, w_t = torch.ones(537, 512), torch.ones(512, 512)
-    mm_torch = float(np.median(_time_calls(lambda: x_t @ w_t, 200, 10)))
+    mm_torch = float(np.median(time_calls(lambda: x_t @ w_t, 200, 10)))
     x_j, w_j = jnp.ones((537, 512)), jnp.ones((512, 512))
     mm = jax.jit(lambda a, b: a @ b)
-    mm_jax = float(np.median(_time_calls(lambda: mm(x_j, w_j).block_until_ready(), 200, 10)))
+    mm_jax = float(np.median(time_calls(lambda: mm(x_j, w_j).block_until_ready(), 200, 10)))
     matmul_flops = 2 * 537 * 512 * 512
 
     result = {

@@ -18,9 +18,9 @@ agent checkpoint with its pruning plan in the metadata, run in the dense agent's
 --checkpoint OUT/pruned_model`` evaluates it, ``compact_jax.search.compacted.load_pruned_agent`` loads it with its
 plan).
 
-``--round-kept M`` rounds the candidates' kept units in ``--round-groups`` up to a multiple of M before selection
-(``compact_jax.pruning.round_kept_units``), so what is selected, verified, reported and saved is the controller with
-hardware-friendly widths; ``stable_in_search`` / ``search_metrics`` still describe the unrounded one the search
+``--round-kept M`` (default 16; 1: off) rounds the candidates' kept units in ``--round-groups`` (default the
+encoder convs) up to a multiple of M before selection (``compact_jax.pruning.round_kept_units``), so what is
+selected, verified, reported and saved is the controller with hardware-friendly widths; ``stable_in_search`` / ``search_metrics`` still describe the unrounded one the search
 found (``round_kept.search_coefficients``).
 
 ``--latency-budget-ms X --latency-model OUT/latency_model.json`` (from ``benchmarks.latency --profile-groups`` on
@@ -64,7 +64,7 @@ from compact_jax.search.latency import latency_check, load_latency_model, with_p
 from compact_jax.search.objective import TARGET, Objective
 from compact_jax.search.finetune import finetune_pruned
 from compact_jax.search.planners import PLANNERS, agent_planner, planner_config, planner_entry, with_planner
-from compact_jax.search.problem import Problem, certified_starts, load_problem, with_base
+from compact_jax.search.problem import Layout, Problem, certified_starts, load_problem, with_base
 from compact_jax.search.select import Verification, search_candidates, search_result, select_candidate, verify
 from compact_jax.search.state import CHECKPOINT_DIR, SearchState, require_checkpoint
 from compact_jax.tdmpc.config import MATMULS
@@ -77,7 +77,7 @@ CANDIDATE_FACTOR = 4  # candidate starts per certified search episode
 SEARCH_IMPORTANCE = ("l2", "l1") + DATA_METHODS  # taylor needs a loss the search does not have
 
 
-def uniform_coefficients(problem: Problem, target: float, names: list[str] | None = None) -> np.ndarray:
+def uniform_coefficients(problem: Problem | Layout, target: float, names: list[str] | None = None) -> np.ndarray:
     """Full coefficients: the smallest uniform coefficient of the groups ``names`` (default: the searched ones)
     reaching sparsity ``target``, the other groups 0 (ValueError if it can't)."""
     names = list(problem.space.names) if names is None else names
@@ -88,7 +88,7 @@ def uniform_coefficients(problem: Problem, target: float, names: list[str] | Non
     return c
 
 
-def matching_groups(problem: Problem, patterns: list[str] | None, flag: str) -> list[str]:
+def matching_groups(problem: Problem | Layout, patterns: list[str] | None, flag: str) -> list[str]:
     """The searched groups whose names match any of the shell ``patterns`` (all of them for ``None``);
     ``ValueError`` naming ``flag`` if none does."""
     names = list(problem.space.names)
@@ -164,10 +164,11 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
                      "iterative pruning: search, fine-tune the selected controller, search again on top of it, "
                      "this many times (needs --finetune-steps > 0; default 1)")
     add_finetune_args(p)
-    cli.add_positive(p, "--round-kept", None,
-                     "for deployment: round the kept units of --round-groups up to a multiple of this (e.g. 16: "
-                     "XLA:CPU runs convolutions much faster at 16 or 32 channels than at 17-31); selection, "
-                     "verification and the saved model then use the rounded controllers (default: no rounding)")
+    cli.add_positive(p, "--round-kept", 16,
+                     "hardware-friendly widths: round the kept units of --round-groups up to a multiple of this "
+                     "before selection, so selection, verification and the saved model use the rounded "
+                     "controllers (default 16: XLA:CPU runs the encoder convolutions much faster at 16 or 32 "
+                     "channels than at 17-31; rounding up only brings units back; 1: no rounding)")
     p.add_argument("--round-groups", nargs="+", default=["encoder/Conv_*"],
                    help="shell patterns of the group names --round-kept applies to (default: the encoder convs)")
     p.add_argument("--latency-budget-ms", type=float, default=None,
@@ -222,21 +223,27 @@ def latency_model(args, problem: Problem | None = None):
     return load_latency_model(args.latency_model, args.controller, None if problem is None else problem.groups)
 
 
-def build_problem(args) -> Problem:
-    """The dense agent, its V and the groups, after the checks that need them (``--round-groups``)."""
+def build_problem(args, check=None) -> Problem:
+    """The dense agent, its V and the groups, after the checks that need the groups (``--round-groups``, the
+    latency model's groups, and ``check(layout)``, e.g. a start out of reach) and before the calibration."""
     cli.agent_env(args)  # refuses an --integrator other than the agent's
     planner = planner_config(args.planner, agent_planner(args.checkpoint), args.matmul) if args.controller == "plan" \
         else None
-    problem = load_problem(args.checkpoint, args.lyapunov, args.controller, args.importance, args.max_coefficient,
-                           planner, compensation=args.compensation, ridge=args.ridge,
-                           calibration_episodes=args.calibration_episodes, seed=args.seed)
-    if args.round_kept is not None:  # a pattern that matches no group is refused now, not after the search
-        try:
-            round_kept_units(problem.groups, np.zeros(len(problem.groups), np.float32), args.round_kept,
-                             tuple(args.round_groups))
-        except ValueError as e:
-            raise ValueError(f"--round-kept: {e}") from e
-    return problem
+
+    def checks(layout):
+        if args.round_kept > 1:  # a pattern that matches no group is refused now, not after the search
+            try:
+                round_kept_units(layout.groups, np.zeros(len(layout.groups), np.float32), args.round_kept,
+                                 tuple(args.round_groups))
+            except ValueError as e:
+                raise ValueError(f"--round-kept: {e}") from e
+        latency_model(args, layout)
+        if check is not None:
+            check(layout)
+
+    return load_problem(args.checkpoint, args.lyapunov, args.controller, args.importance, args.max_coefficient,
+                        planner, compensation=args.compensation, ridge=args.ridge,
+                        calibration_episodes=args.calibration_episodes, seed=args.seed, check=checks)
 
 
 def _plot_progress(path: Path, search: SearchState, objective: Objective) -> None:
@@ -285,7 +292,7 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
     groups in the first round; a later round starts where the previous one ended, on its fine-tuned controller."""
     t_start = time.perf_counter()
     config = check_search_input(args)
-    problem = build_problem(args) if problem is None else problem
+    problem = build_problem(args, check=initial_c) if problem is None else problem
     c0 = initial_c(problem)
     latency = latency_model(args, problem)
     objective = objective.with_latency_budget(args.latency_budget_ms)
@@ -307,7 +314,7 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
     after = last.get("after")
     c = selection.coefficients
     model_dir, widths = save_model(out / "pruned_model", last["verifier"], c, tuned)
-    round_kept = None if args.round_kept is None else {"multiple": args.round_kept, "groups": list(args.round_groups)}
+    round_kept = {"multiple": args.round_kept, "groups": list(args.round_groups)} if args.round_kept > 1 else None
     final = before if after is None else after
     result = {
         "experiment": name,
@@ -371,7 +378,8 @@ def search_round(args, problem: Problem, objective: Objective, config: SearchCon
     if search.generations_done < config.generations:
         raise unfinished(args, search, config, here)
     verifier = verification_problem(args, problem)
-    candidates = search_candidates(problem, search, args.round_kept, tuple(args.round_groups))
+    candidates = search_candidates(problem, search, args.round_kept if args.round_kept > 1 else None,
+                                   tuple(args.round_groups))
     selection = select_candidate(problem, objective, candidates, args.seed, args.select_episodes)
     verification = verify(verifier, selection.coefficients, args.seed, args.verify_episodes)
     step = {"search": search, "selection": selection, "verification": verification, "finetuned": None,

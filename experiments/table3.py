@@ -34,7 +34,7 @@ from compact_jax.io import atomic_write_json
 from compact_jax.lyapunov.metrics import controller_entry
 from compact_jax.pruning import sparsity
 from compact_jax.search.planners import PLANNERS, agent_planner, planner_config, planner_entry
-from compact_jax.search.problem import Problem, episode_keys, load_problem
+from compact_jax.search.problem import Layout, Problem, episode_keys, load_problem
 from compact_jax.search.select import VERIFICATION_STREAM, judge
 from compact_jax.tdmpc.config import MATMULS
 from compact_jax.tdmpc.rollout import CONTROLLERS
@@ -72,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def searched_rows(paths: list[str], problem: Problem) -> list[dict]:
+def searched_rows(paths: list[str], problem: Problem | Layout) -> list[dict]:
     """The verified controllers of coefficient searches, as their results.json report them."""
     rows = []
     for path in paths:
@@ -102,12 +102,15 @@ def run(args) -> dict:
     cli.agent_env(args)  # refuses an --integrator other than the agent's
     planner = planner_config(args.planner, agent_planner(args.checkpoint), args.matmul) \
         if args.controller == "plan" else None
+
+    def levels_and_searched(pb) -> tuple[list[str], list, list[dict]]:  # a Layout before the calibration, then
+        names = matching_groups(pb, args.groups, "--groups")                # the Problem
+        return names, [uniform_coefficients(pb, t, names) for t in pruned_targets], searched_rows(args.searched, pb)
+
     problem = load_problem(args.checkpoint, args.lyapunov, args.controller, args.importance, args.max_coefficient,
                            planner, compensation=args.compensation, ridge=args.ridge,
-                           calibration_episodes=args.calibration_episodes, seed=args.seed)
-    names = matching_groups(problem, args.groups, "--groups")
-    cs = [uniform_coefficients(problem, t, names) for t in pruned_targets]
-    extra = searched_rows(args.searched, problem)
+                           calibration_episodes=args.calibration_episodes, seed=args.seed, check=levels_and_searched)
+    names, cs, extra = levels_and_searched(problem)
     out = cli.out_dir(args)
 
     judgement = judge(problem, cs, episode_keys(args.seed, VERIFICATION_STREAM, args.episodes))

@@ -14,13 +14,13 @@ from compact_jax.tdmpc.checkpoint import default_checkpoint_path
 
 EXPERIMENTS = ["component_sensitivity", "evaluate", "export", "finetune", "lyapunov_report", "pruning_groups",
                "return_bound", "sparsity_target", "stability_boundary", "table3", "train_lyapunov", "train_tdmpc"]
-BENCHMARKS = ["agent_speed", "compensation_speed", "env_throughput", "latency", "lyapunov_speed", "search_throughput",
-              "torch_reference", "update_speed"]
+BENCHMARKS = ["agent_speed", "compensation_speed", "env_throughput", "latency", "lyapunov_speed", "plan_breakdown",
+              "search_throughput", "torch_reference", "update_speed"]
 COMMANDS = [f"experiments.{name}" for name in EXPERIMENTS] + [f"benchmarks.{name}" for name in BENCHMARKS]
 WITH_CHECKPOINT = ["experiments.component_sensitivity", "experiments.evaluate", "experiments.lyapunov_report",
                    "experiments.pruning_groups", "experiments.sparsity_target", "experiments.stability_boundary",
                    "experiments.table3", "experiments.train_lyapunov", "benchmarks.latency",
-                   "benchmarks.search_throughput", "benchmarks.compensation_speed"]
+                   "benchmarks.search_throughput", "benchmarks.compensation_speed", "benchmarks.plan_breakdown"]
 AGENT_ARGS = {"experiments.evaluate": ["--controller", "policy"]}  # the default controller needs no agent
 
 
@@ -117,6 +117,8 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("experiments.export", ["--steps", "0"], "--steps: must be >= 1"),
     ("experiments.export", ["--cross-compile", "rpi5", "--formats", "onnx"], "--cross-compile needs"),
     ("benchmarks.torch_reference", ["--plan-calls", "0"], "--plan-calls: must be >= 1"),
+    ("benchmarks.plan_breakdown", ["--widths", "0"], "--widths must be >= 1"),
+    ("benchmarks.plan_breakdown", ["--reps", "0"], "--reps: must be >= 1"),
     ("benchmarks.update_speed", ["--updates", "0"], "--updates: must be >= 1"),
     ("experiments.evaluate", ["--backend", "dm_control", "--gif"], "--gif is not supported"),
     ("benchmarks.compensation_speed", ["--finetune-steps", "1"], "--finetune-steps: must be >= 2"),

@@ -207,3 +207,19 @@ def test_round_kept_units_keeps_a_multiple_rounding_up_on_matching_groups_only(t
         round_kept_units(groups, c, 4, ("nothing*",))
     with pytest.raises(ValueError, match="multiple"):
         round_kept_units(groups, c, 0)
+
+
+def test_round_kept_units_nearest_rounds_each_kept_count_to_the_closest_multiple(told):
+    from compact_jax.pruning import round_kept_units
+
+    _, params, _, groups = told
+    c = np.random.default_rng(1).uniform(0.1, 0.9, len(groups)).astype(np.float32)
+    before = kept_units(groups, c)
+    after = kept_units(groups, round_kept_units(groups, c, 4, mode="nearest"))
+    assert any(len(b) % 4 for b in before)  # the case is not trivial
+    for b, a, g in zip(before, after, groups):
+        assert len(a) % 4 == 0 or len(a) == g.n_units
+        assert abs(len(a) - len(b)) <= 2 or len(a) == min(4, g.n_units)
+        assert (set(a) <= set(b)) or (set(b) <= set(a))  # the same ranking, cut at another count
+    with pytest.raises(ValueError, match="mode"):
+        round_kept_units(groups, c, 4, mode="down")

@@ -96,17 +96,27 @@ def kept_units(groups: GroupSet, c) -> list[np.ndarray]:
     return [np.flatnonzero(keep_units(g, c[i])) for i, g in enumerate(groups)]
 
 
-def round_kept_units(groups: GroupSet, c, multiple: int, patterns: tuple[str, ...] = ("*",)) -> np.ndarray:
-    """Coefficients like ``c`` whose matching groups keep a multiple of ``multiple`` units (rounded up, at most all).
+ROUNDINGS = ("up", "nearest")
 
-    For deployment: CPU kernels (XLA's convolutions, BLAS micro-kernels) run fastest at channel counts that fill
-    whole vector registers, and a pruned layer of 31 channels can be slower than the dense one of 32. Rounding up
-    keeps more units than ``c`` asked, never fewer, so the result prunes a subset of what ``c`` prunes; re-verify
-    stability with the rounded coefficients all the same, they define a different controller. ``patterns``: shell
+
+def round_kept_units(groups: GroupSet, c, multiple: int, patterns: tuple[str, ...] = ("*",),
+                     mode: str = "up") -> np.ndarray:
+    """Coefficients like ``c`` whose matching groups keep a multiple of ``multiple`` units (at most all of them).
+
+    For deployment: CPU kernels (XLA's convolutions, the GEMM micro-kernels) run fastest at widths that fill whole
+    vector registers and tiles, and a pruned layer of 31 channels can be slower than the dense one of 32 (on the
+    2-core AVX-512 box a 537 × 388 × 388 product ran at 183 GFLOP/s, 537 × 384 × 384 at 225).
+
+    ``mode="up"`` keeps more units than ``c`` asked, never fewer, so the result prunes a subset of what ``c``
+    prunes (what a search uses: it removes nothing the search did not); ``"nearest"`` rounds the kept count to the
+    nearest multiple (half up, at least one multiple), so the sparsity stays near ``c``'s (what a sweep at a target
+    sparsity uses). Either way the result is another controller: re-verify its stability. ``patterns``: shell
     patterns on group names (``fnmatch``), e.g. ``("encoder/Conv_*",)``; other groups keep their coefficient.
     """
     if multiple < 1:
         raise ValueError(f"multiple must be >= 1, got {multiple}")
+    if mode not in ROUNDINGS:
+        raise ValueError(f"mode must be one of {ROUNDINGS}, got {mode!r}")
     c = concrete_coefficients(groups, c).copy()
     matched = [i for i, g in enumerate(groups) if any(fnmatch.fnmatchcase(g.name, p) for p in patterns)]
     if not matched:
@@ -114,6 +124,10 @@ def round_kept_units(groups: GroupSet, c, multiple: int, patterns: tuple[str, ..
     for i in matched:
         n = groups[i].n_units
         kept = n - int(n_removed(groups[i], c[i]))
-        kept = min(n, -(-kept // multiple) * multiple)
+        if mode == "up":
+            kept = -(-kept // multiple) * multiple
+        else:
+            kept = max(multiple, (2 * kept + multiple) // (2 * multiple) * multiple)
+        kept = min(n, kept)
         c[i] = np.float32((n - kept) / n)
     return c

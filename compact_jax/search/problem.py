@@ -14,6 +14,7 @@ import dataclasses
 import math
 import os
 import time
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -81,6 +82,16 @@ class Problem:
         return compensate(self.groups, self.base_params, np.asarray(c, np.float32), self.compensation)
 
 
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """A problem's groups (unranked) and search space, known before any calibration: what a check of the input
+    needs (``load_problem``'s ``check``). The ranked ``Problem`` has the same group names, sizes and space, so a
+    function of ``problem.groups`` and ``problem.space`` alone takes either."""
+
+    groups: GroupSet
+    space: SearchSpace
+
+
 def searched_groups(groups: GroupSet, controller: str) -> list[str]:
     """Names of the component-specific groups whose components ``controller`` reads."""
     if controller not in CONTROLLER_COMPONENTS:
@@ -102,13 +113,15 @@ def load_problem(
     calibration_episodes: int = 32,
     seed: int = 0,
     calibrate: bool = False,
+    check: Callable[[Layout], Any] | None = None,
 ) -> Problem:
     """The problem of pruning the agent at ``checkpoint`` (default: the shipped one) judged by the V at
     ``lyapunov`` (default ``<checkpoint>/lyapunov``) with ``criteria`` (default: those calibrated with that V).
     ``planner`` replaces the agent's planner of the ``plan`` controller. A data-driven ``importance`` or a
     ``compensation`` other than ``"none"`` calibrates on ``calibration_episodes`` dense closed-loop episodes of the
     seed's calibration stream (``calibration.calibrate_agent``); ``calibrate`` asks for the calibration whatever
-    needs it."""
+    needs it. ``check(layout)`` runs on the groups and the search space before the calibration (seconds to
+    minutes), so input it refuses (``ValueError``) costs no calibration."""
     checkpoint = default_checkpoint_path() if checkpoint is None else checkpoint
     cfg, params = load_agent(checkpoint)
     lyap_cfg, v_variables, metadata = load_lyapunov(lyapunov if lyapunov is not None else lyapunov_path(checkpoint),
@@ -117,6 +130,8 @@ def load_problem(
     if planner is not None:
         cfg = dataclasses.replace(cfg, planner=planner)
     groups = find_groups(told_closed_loop_fn(TOLD(cfg.model)), params, *told_example_inputs(cfg.model))
+    if check is not None:
+        check(Layout(groups, SearchSpace.of(groups, searched_groups(groups, controller), max_coefficient)))
     env = agent_env(checkpoint)
     groups, comp, calibration, info = ranked_and_compensated(groups, params, cfg, env, controller, importance,
                                                              compensation, ridge, calibration_episodes, seed,
