@@ -7,9 +7,9 @@
 Controllers: the dense agent (``--checkpoint``, default the shipped one), the agent compacted at each
 ``--sparsities`` target (COM-PACT's uniform coefficient over the component groups, the latent coupling group kept;
 ``coefficients_for_sparsity``) — each also with hardware-friendly widths: the kept units of ``--round-groups``
-(default all component groups) rounded to the nearest multiple of ``--round-kept`` (``pruning.round_kept_units``: XLA:CPU's
-convolutions are much slower at odd channel counts, its GEMMs at widths off its tiles: 537 × 388 × 388 ran at 183
-GFLOP/s here, 537 × 384 × 384 at 225) — and every saved model of ``--models`` (any agent
+(default all component groups) rounded to the nearest multiple of ``--round-kept`` (``pruning.round_kept_units``:
+XLA:CPU's convolutions are much slower at odd channel counts, its GEMMs at widths off its tiles: 537 × 388 × 388
+ran at 183 GFLOP/s here, 537 × 384 × 384 at 225) — and every saved model of ``--models`` (any agent
 checkpoint folder, e.g. an experiment's ``pruned_model/``). Each controller's step function
 (``compact_jax.tdmpc.controller``; policy ``obs -> action``, plan one MPPI step) runs on
 

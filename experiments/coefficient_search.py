@@ -20,8 +20,8 @@ plan).
 
 ``--round-kept M`` (default 16; 1: off) rounds the candidates' kept units in ``--round-groups`` (default the
 encoder convs) up to a multiple of M before selection (``compact_jax.pruning.round_kept_units``), so what is
-selected, verified, reported and saved is the controller with hardware-friendly widths; ``stable_in_search`` / ``search_metrics`` still describe the unrounded one the search
-found (``round_kept.search_coefficients``).
+selected, verified, reported and saved is the controller with hardware-friendly widths; ``stable_in_search`` /
+``search_metrics`` still describe the unrounded one the search found (``round_kept.search_coefficients``).
 
 ``--latency-budget-ms X --latency-model OUT/latency_model.json`` (from ``benchmarks.latency --profile-groups`` on
 the target machine) makes a controller feasible only when its predicted latency is within X ms

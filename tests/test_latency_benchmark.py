@@ -55,3 +55,23 @@ def test_latency_benchmark_on_a_tiny_agent(tmp_path):
     assert saved["model"] == "compacted" and saved["params"] < dense["params"]
     assert {p["target"] for p in result["projection"]} == set(latency.TARGETS)
     assert (out / "fig1_latency.png").stat().st_size > 10_000
+
+
+def test_plan_breakdown_on_a_tiny_agent(tmp_path):
+    """benchmarks.plan_breakdown: the product rates at every width asked (and the agent's), the planner's parts,
+    and the bound = the plan's product FLOPs at XLA's rate at the agent's width."""
+    from benchmarks import plan_breakdown
+    from compact_jax.tdmpc.planner import plan_flops
+
+    cfg = TDMPCConfig.tiny()
+    agent = save_agent(tmp_path / "agent", cfg, init_params(cfg.model, jax.random.key(0)), integrator="euler")
+    out = tmp_path / "pb"
+    result = plan_breakdown.main(["--out", str(out), "--checkpoint", str(agent), "--widths", "8", "--reps", "2"])
+    assert json.loads((out / "results.json").read_text()) == json.loads(json.dumps(result))
+    width = cfg.model.width("dynamics/Dense_1")
+    assert [g["width"] for g in result["gemm"]] == sorted({8, width}, reverse=True)
+    assert all(g["jax_gflops"] > 0 for g in result["gemm"])
+    assert set(result["parts_ms"]) == {"rollout", "rollout_products_only", "terminal_value", "plan"}
+    assert result["plan_flops"] == plan_flops(cfg)
+    rate = next(g["jax_gflops"] for g in result["gemm"] if g["width"] == width)
+    assert result["bound"]["plan_ms_at_xla_gemm_rate"] == pytest.approx(plan_flops(cfg) / rate / 1e6)
