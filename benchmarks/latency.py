@@ -52,7 +52,7 @@ jax.config.update("jax_cpu_enable_async_dispatch", False)
 import numpy as np  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
-from benchmarks.timing import cpu_info, machine_info as host_info, percentiles  # noqa: E402
+from benchmarks.timing import cpu_info, machine_info as host_info, percentiles, time_calls  # noqa: E402
 from compact_jax.deploy.runtimes import (  # noqa: E402
     UnsupportedOpError,
     compile_iree,
@@ -242,24 +242,15 @@ def matmul_floor(threads: int, size: int = 2048, reps: int = 10) -> dict[str, fl
     out = {}
     x = jnp.ones((size, size), jnp.float32)
     mm = jax.jit(lambda a, b: a @ b)
-    mm(x, x).block_until_ready()
-    best = min(_wall(lambda: mm(x, x).block_until_ready()) for _ in range(reps))
-    out["jax"] = flops / best / 1e9
+    out["jax"] = flops / min(time_calls(lambda: mm(x, x).block_until_ready(), reps, 1)) / 1e9
     try:
         import torch
     except ImportError:
         return out
     torch.set_num_threads(threads)
     t = torch.ones(size, size)
-    t @ t
-    out["torch"] = flops / min(_wall(lambda: t @ t) for _ in range(reps)) / 1e9
+    out["torch"] = flops / min(time_calls(lambda: t @ t, reps, 1)) / 1e9
     return out
-
-
-def _wall(fn) -> float:
-    start = time.perf_counter()
-    fn()
-    return time.perf_counter() - start
 
 
 def machine_info(threads: int) -> dict:

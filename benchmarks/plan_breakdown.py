@@ -133,7 +133,7 @@ def build_parser():
     cli.add_checkpoint(p)
     p.add_argument("--widths", type=int, nargs="+", default=[512, 480, 448, 416, 400, 388, 384, 352, 320],
                    help="hidden widths w of the S x w x w products to time (default: the dense 512 down to 320)")
-    cli.add_positive(p, "--reps", 20, "timed calls per measurement (median)")
+    cli.add_positive(p, "--reps", 20, "timed calls per measurement (the parts: median; the product rates: best)")
     cli.add_positive(p, "--threads", len(os.sched_getaffinity(0)), "PyTorch intra-op threads (XLA uses every core)")
     cli.add_seed(p, help="seed of the inputs")
     return p
