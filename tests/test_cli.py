@@ -113,6 +113,7 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("benchmarks.latency", ["--reps", "0"], "--reps: must be >= 1"),
     ("benchmarks.latency", ["--sparsities", "120"], "--sparsities in"),
     ("benchmarks.latency", ["--models", "MISSING"], "--models: no TD-MPC checkpoint"),
+    ("benchmarks.latency", ["--round-groups", "nothing*"], "match none of the component groups"),
     ("experiments.export", ["--model", "MISSING"], "no TD-MPC checkpoint"),
     ("experiments.export", ["--steps", "0"], "--steps: must be >= 1"),
     ("experiments.export", ["--cross-compile", "rpi5", "--formats", "onnx"], "--cross-compile needs"),
