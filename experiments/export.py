@@ -90,16 +90,20 @@ def recorded_inputs(step, observations: np.ndarray, seed: int) -> tuple[list[lis
     return inputs, outputs
 
 
-def max_difference(reference: list[list], outputs: list[list]) -> float:
-    """Largest absolute difference over every step and output (booleans compared as 0/1)."""
-    worst = 0.0
-    for ref_step, out_step in zip(reference, outputs):
-        for r, o in zip(ref_step, out_step):
+def differences(reference: list[list], outputs: list[list]) -> np.ndarray:
+    """Largest absolute difference per step and output, shape ``(steps, outputs)`` (booleans compared as 0/1; a
+    shape mismatch counts as ``inf``)."""
+    table = np.zeros((len(reference), len(reference[0]) if reference else 0))
+    for t, (ref_step, out_step) in enumerate(zip(reference, outputs)):
+        for i, (r, o) in enumerate(zip(ref_step, out_step)):
             r, o = np.asarray(r, np.float64), np.asarray(o, np.float64)
-            if r.shape != o.shape:
-                return float("inf")
-            worst = max(worst, float(np.max(np.abs(r - o), initial=0.0)))
-    return worst
+            table[t, i] = np.inf if r.shape != o.shape else float(np.max(np.abs(r - o), initial=0.0))
+    return table
+
+
+def max_difference(reference: list[list], outputs: list[list]) -> float:
+    """Largest absolute difference over every step and output."""
+    return float(differences(reference, outputs).max(initial=0.0))
 
 
 def export_all(step, example: list[np.ndarray], out: Path, formats, cross: list[str]) -> dict:
@@ -142,15 +146,11 @@ def export_all(step, example: list[np.ndarray], out: Path, formats, cross: list[
 
 
 def check_parity(artifacts: dict, inputs: list, reference: list) -> dict:
-    """Each format's outputs on the recorded inputs vs JAX's: ``{format: max |difference|}``."""
+    """Each format's outputs on the recorded inputs vs JAX's: ``{format: differences (steps, outputs)}``."""
     runners = {"stablehlo": load_runtime("jax", artifacts["stablehlo"]) if "stablehlo" in artifacts else None,
                "onnx": load_runtime("onnxruntime", artifacts["onnx"]) if "onnx" in artifacts else None,
                "iree": load_runtime("iree", artifacts["iree"]) if "iree" in artifacts else None}
-    result = {}
-    for fmt, run in runners.items():
-        if run is not None:
-            result[fmt] = max_difference(reference, [run(*x) for x in inputs])
-    return result
+    return {fmt: differences(reference, [run(*x) for x in inputs]) for fmt, run in runners.items() if run is not None}
 
 
 def build_parser():
@@ -188,9 +188,12 @@ def run(args) -> dict:
     except UnsupportedOpError as e:
         raise cli.fail(str(e)) from None
     parity = check_parity(artifacts, inputs, reference)
-    for fmt, err in parity.items():
-        report[fmt]["max_abs_difference"] = err
-        report[fmt]["parity_ok"] = bool(err <= args.tolerance)
+    for fmt, table in parity.items():
+        report[fmt]["max_abs_difference"] = float(table.max(initial=0.0))
+        report[fmt]["max_abs_difference_by_output"] = {n: float(table[:, i].max(initial=0.0))
+                                                        for i, n in enumerate(step.output_names)}
+        report[fmt]["steps_over_tolerance"] = int((table.max(axis=1, initial=0.0) > args.tolerance).sum())
+        report[fmt]["parity_ok"] = report[fmt]["steps_over_tolerance"] == 0
     np.savez_compressed(out / "recorded.npz", **{f"input_{n}": np.stack([x[i] for x in inputs])
                                                   for i, n in enumerate(step.input_names)},
                         **{f"jax_{n}": np.stack([y[i] for y in reference]) for i, n in enumerate(step.output_names)})
@@ -210,11 +213,12 @@ def run(args) -> dict:
     atomic_write_json(out / "results.json", result)
     print(f"[{args.controller}, {info['params']:,} params ({100 * info['sparsity']:.1f} % sparse), "
           f"{args.steps} recorded steps]")
-    print(f"{'format':<16} {'bytes':>10} {'export (s)':>10} {'max |diff|':>11}  parity")
+    print(f"{'format':<16} {'bytes':>10} {'export (s)':>10} {'max |diff|':>11} {'steps > tol':>11}  parity")
     for fmt, r in report.items():
-        err = r.get("max_abs_difference")
-        print(f"{fmt:<16} {r['bytes']:>10,} {r['export_s']:>10.1f} "
-              f"{'-' if err is None else f'{err:.1e}':>11}  {'ok' if r.get('parity_ok') else r.get('parity', 'FAIL')}")
+        err, over = r.get("max_abs_difference"), r.get("steps_over_tolerance")
+        print(f"{fmt:<16} {r['bytes']:>10,} {r['export_s']:>10.1f} {'-' if err is None else f'{err:.1e}':>11} "
+              f"{'-' if over is None else f'{over}/{args.steps}':>11}  "
+              f"{'ok' if r.get('parity_ok') else r.get('parity', 'FAIL')}")
     print(f"wrote {out / 'results.json'}")
     failed = [f for f, r in report.items() if r.get("parity_ok") is False]
     if failed:

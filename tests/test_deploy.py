@@ -112,7 +112,9 @@ def test_cli_exports_a_saved_agent_and_rejects_bad_input(tmp_path, capsys):
                      "--formats", "stablehlo"])
     result = json.loads((out / "results.json").read_text())
     assert result["integrator"] == "euler" and result["sparsity"] == pytest.approx(0.0)
-    assert result["formats"]["stablehlo"]["parity_ok"] and Path(result["formats"]["stablehlo"]["path"]).is_file()
+    stablehlo = result["formats"]["stablehlo"]
+    assert stablehlo["parity_ok"] and stablehlo["steps_over_tolerance"] == 0 and Path(stablehlo["path"]).is_file()
+    assert list(stablehlo["max_abs_difference_by_output"]) == ["action", "next_mean", "next_first"]
     assert [i["name"] for i in result["inputs"]] == ["obs", "mean", "first", "key"]
     recorded = np.load(out / "recorded.npz")
     assert recorded["input_obs"].shape == (2, *CFG.model.obs_shape) and recorded["jax_action"].shape == (2, 1)

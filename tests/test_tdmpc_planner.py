@@ -1,5 +1,5 @@
-"""MPPI planner: ranges, warm start, preference for the better action, vmap over controllers, one compile,
-bfloat16 matmuls."""
+"""MPPI planner: ranges, warm start, preference for the better action, an elite draw that rounding cannot flip,
+vmap over controllers, one compile, bfloat16 matmuls."""
 
 import dataclasses
 from functools import partial
@@ -11,7 +11,7 @@ import pytest
 
 from compact_jax.tdmpc.config import TDMPCConfig
 from compact_jax.tdmpc.model import TOLD, bf16_dot_general, init_params
-from compact_jax.tdmpc.planner import init_planner_state, plan, policy_action
+from compact_jax.tdmpc.planner import elite_indices, init_planner_state, plan, policy_action
 
 CFG = TDMPCConfig.tiny()
 
@@ -53,6 +53,28 @@ def test_planner_prefers_the_better_action():
     for sign in (1.0, -1.0):
         actions = [float(plan(_reward_is(sign), obs, state, jax.random.key(k), cfg)[0][0]) for k in range(5)]
         assert sign * np.mean(actions) > 0.7, (sign, actions)
+
+
+def test_a_rounding_swap_of_two_near_tied_elites_does_not_change_the_drawn_sequence():
+    """The planner's last step (elites, weights exp(τ(V − V_max)), one categorical draw) must map every key to the
+    same sequence whether two near-tied values round one way or the other, as they do between JAX and ONNX Runtime."""
+    k, temperature = 16, 0.5
+    value = jax.random.normal(jax.random.key(3), (128,)) * 3.0
+    ranked = np.argsort(-np.asarray(value))
+    i, j = int(ranked[4]), int(ranked[9])  # two elites, made near-tied in both orders
+    base = value.at[i].set(value[ranked[6]] + 1e-6).at[j].set(value[ranked[6]] + 2e-6)
+    swapped = base.at[i].set(base[j]).at[j].set(base[i])
+
+    def drawn(v, key):
+        idx = elite_indices(v, k)
+        np.testing.assert_array_equal(np.sort(np.asarray(jax.lax.top_k(v, k)[1])), np.asarray(idx))
+        log_w = temperature * (v[idx] - v[idx].max())
+        return int(idx[jax.random.categorical(key, log_w)])
+
+    keys = jax.random.split(jax.random.key(4), 400)
+    a = [drawn(base, key) for key in keys]
+    assert a == [drawn(swapped, key) for key in keys]
+    assert {i, j} <= set(a)  # the test draws both near-tied elites, so their positions matter
 
 
 def test_vmap_over_a_population_of_controllers_equals_a_loop_and_compiles_once():

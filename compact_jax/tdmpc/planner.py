@@ -7,7 +7,9 @@
 
 and refits the sampling distribution to the ``num_elites`` best with weights exp(τ·(V − V_max)) for
 ``iterations`` rounds (mean with momentum, std clamped to [min_std, max_std]). The executed action is the first
-action of one elite drawn by weight — inside the graph (``jax.random.categorical``), so nothing syncs with the host.
+action of one elite drawn by weight — inside the graph (``jax.random.categorical``), so nothing syncs with the host;
+the elites are kept in sample order (``elite_indices``), so a rounding difference between runtimes does not change
+which one a key draws.
 The planning mean is warm-started from the previous step's, shifted by one (``PlannerState``).
 ``cfg.planner.matmul = "bfloat16"`` runs the rolled-out MLPs' matrix products from bfloat16 operands
 (``model.bf16_dot_general``).
@@ -47,6 +49,18 @@ def init_planner_state(cfg: TDMPCConfig, batch_shape: tuple[int, ...] = ()) -> P
         mean=jnp.zeros((*batch_shape, cfg.planner.horizon, cfg.model.action_dim), jnp.float32),
         first=jnp.ones(batch_shape, bool),
     )
+
+
+def elite_indices(value: jax.Array, num_elites: int) -> jax.Array:
+    """The indices of the ``num_elites`` largest ``value``s, in ascending index order (not by rank).
+
+    Why not ``top_k``'s order: the executed action is one elite drawn by weight, and a categorical draw maps a key
+    to a position. In rank order two near-tied sequences swap positions when their values round differently (another
+    runtime, another CPU), and the same key then executes a different elite: ONNX Runtime and IREE disagreed with
+    JAX on 2 of 32 recorded steps by up to 0.03. In sample order a rounding difference only moves the weights by as
+    much, so the draw is unchanged unless the elite *set* itself changes (0 of 32 steps).
+    """
+    return jnp.sort(jax.lax.top_k(value, num_elites)[1])
 
 
 @partial(jax.jit, static_argnames=("cfg", "horizon"))
@@ -134,7 +148,8 @@ def plan(
         actions = jnp.clip(mean[:, None] + std[:, None] * noise, -1.0, 1.0)
         actions = jnp.concatenate([actions, pi_actions], axis=1)
         value = jnp.nan_to_num(estimate_value(z, actions, k_value), nan=0.0)
-        elite_value, elite_idx = jax.lax.top_k(value, pc.num_elites)
+        elite_idx = elite_indices(value, pc.num_elites)
+        elite_value = value[elite_idx]
         elite_actions = actions[:, elite_idx]  # (h, elites, adim)
         score = jnp.exp(pc.temperature * (elite_value - elite_value.max()))
         score = score / score.sum()
