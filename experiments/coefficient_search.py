@@ -370,8 +370,10 @@ def search_round(args, problem: Problem, objective: Objective, config: SearchCon
     if latency is not None:
         evaluate = with_predicted_latency(evaluate, latency, problem.groups)
     resume = args.resume and (here / "search" / CHECKPOINT_DIR).is_dir()
+    # The controller and its planner settings belong to the search: a resumed search must judge as it began.
     settings = {"pruning": {"importance": args.importance, "compensation": args.compensation, "ridge": args.ridge,
-                            "calibration_episodes": args.calibration_episodes, "round": index + 1}}
+                            "calibration_episodes": args.calibration_episodes, "round": index + 1},
+                "searched_with": planner_entry(problem, args.planner)}
     search = run_cmaes(evaluate, problem.space, objective, config, args.seed, c0, checkpoint_dir=here / "search",
                        resume=resume, progress=not args.no_progress, extra_settings=settings,
                        time_budget=args.time_budget, started=started)

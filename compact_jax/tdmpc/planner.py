@@ -51,6 +51,24 @@ def init_planner_state(cfg: TDMPCConfig, batch_shape: tuple[int, ...] = ()) -> P
     )
 
 
+def sequence_values(params, z: jax.Array, actions: jax.Array, key: jax.Array, cfg: TDMPCConfig) -> jax.Array:
+    """Eq. 6 for each of the ``actions.shape[1]`` sequences ``actions`` (horizon, sequences, action_dim), all
+    starting from the latent ``z``; the terminal action is π's with ``min_std`` noise from ``key`` (TD-MPC)."""
+    pc = cfg.planner
+    model = TOLD(cfg.model, matmul=pc.matmul)
+    zs = jnp.broadcast_to(z, (actions.shape[1], z.shape[-1]))
+
+    def body(carry, a):
+        zt, ret, disc = carry
+        zt, r = model.apply(params, zt, a, method=TOLD.next)
+        return (zt, ret + disc * r, disc * pc.discount), None
+
+    init = (zs, jnp.zeros(actions.shape[1]), jnp.ones(()))
+    (zh, ret, disc), _ = jax.lax.scan(body, init, actions)
+    q1, q2 = model.apply(params, zh, model.apply(params, zh, pc.min_std, key, method=TOLD.pi), method=TOLD.Q)
+    return ret + disc * jnp.minimum(q1, q2)
+
+
 def elite_indices(value: jax.Array, num_elites: int) -> jax.Array:
     """The indices of the ``num_elites`` largest ``value``s, in ascending index order (not by rank).
 
@@ -111,20 +129,6 @@ def plan(
     def policy(z, k):
         return model.apply(params, z, pc.min_std, k, method=TOLD.pi)
 
-    def estimate_value(z, actions, k):
-        """Eq. 6 for each of the ``actions.shape[1]`` sequences (all starting from latent ``z``)."""
-        zs = jnp.broadcast_to(z, (actions.shape[1], z.shape[-1]))
-
-        def body(carry, a):
-            zt, ret, disc = carry
-            zt, r = step(zt, a)
-            return (zt, ret + disc * r, disc * pc.discount), None
-
-        init = (zs, jnp.zeros(actions.shape[1]), jnp.ones(()))
-        (zh, ret, disc), _ = jax.lax.scan(body, init, actions)
-        q1, q2 = model.apply(params, zh, policy(zh, k), method=TOLD.Q)
-        return ret + disc * jnp.minimum(q1, q2)
-
     z = encode(obs)
 
     # Policy trajectories (TD-MPC samples them once per step, with the minimum std).
@@ -147,7 +151,7 @@ def plan(
         noise = jax.random.normal(k_sample, (h, n, adim))
         actions = jnp.clip(mean[:, None] + std[:, None] * noise, -1.0, 1.0)
         actions = jnp.concatenate([actions, pi_actions], axis=1)
-        value = jnp.nan_to_num(estimate_value(z, actions, k_value), nan=0.0)
+        value = jnp.nan_to_num(sequence_values(params, z, actions, k_value, cfg), nan=0.0)
         elite_idx = elite_indices(value, pc.num_elites)
         elite_value = value[elite_idx]
         elite_actions = actions[:, elite_idx]  # (h, elites, adim)
