@@ -17,8 +17,10 @@ experiment's ``pruned_model/``, an agent checkpoint with its pruning plan). The 
 Parity: ``--steps`` observations are recorded from a real episode of the agent's own env (the policy drives, so
 recording is cheap even for the planner), the JAX step runs through them (the planner's state chained from step
 to step), and every runtime gets the same inputs. ``results.json`` has each format's largest absolute difference
-from JAX; the run fails (exit 1) if any exceeds ``--tolerance``. A format that cannot express an op of the
-controller stops the run with one ``error:`` line naming the op.
+from JAX (per output, and how many steps exceed ``--tolerance``); the run fails (exit 1) if any step does. For the
+planner, ``value_parity`` also checks its continuous part alone (Eq. 6's values of random sequences), which says
+whether a failing step comes from rounding that MPPI's weights amplify or from a real difference. A format that
+cannot express an op of the controller stops the run with one ``error:`` line naming the op.
 """
 
 from __future__ import annotations
@@ -44,7 +46,8 @@ from compact_jax.envs.rollout import episode
 from compact_jax.io import atomic_write_bytes, atomic_write_json, atomic_write_text
 from compact_jax.tdmpc.checkpoint import agent_env, default_checkpoint_path, load_agent
 from compact_jax.tdmpc.controller import CONTROLLERS, controller_step, key_sequence
-from compact_jax.tdmpc.model import abstract_params, count_params
+from compact_jax.tdmpc.model import TOLD, abstract_params, count_params
+from compact_jax.tdmpc.planner import sequence_values
 from compact_jax.tdmpc.rollout import policy_act
 from experiments import cli
 
@@ -153,6 +156,52 @@ def check_parity(artifacts: dict, inputs: list, reference: list) -> dict:
     return {fmt: differences(reference, [run(*x) for x in inputs]) for fmt, run in runners.items() if run is not None}
 
 
+def value_parity(cfg, params, observations: np.ndarray, seed: int, formats) -> dict:
+    """The planner's continuous part checked alone: Eq. 6's values of ``num_samples + num_pi_trajs`` random action
+    sequences from each recorded observation, in each format against JAX.
+
+    MPPI weights its elites by exp(τ·(V − V_max)) and keeps the top ``num_elites``, so a difference in V passes into
+    the planning mean scaled by τ, and a near-tie at the last elite can change the set. ``elite_boundary_gap`` is
+    JAX's V_(k) − V_(k+1) per observation: where it is below a format's difference in V, the formats may plan with
+    different elites.
+    """
+    pc = cfg.planner
+    n, k = pc.num_samples + pc.num_pi_trajs, pc.num_elites
+    model = TOLD(cfg.model)
+
+    def values(obs, actions, key_data):
+        z = model.apply(params, obs, method=TOLD.encode)
+        return sequence_values(params, z, actions, jax.random.wrap_key_data(key_data), cfg)
+
+    rng = np.random.default_rng(seed)
+    keys = key_sequence(seed + 1, len(observations))
+    inputs = [[o, rng.uniform(-1.0, 1.0, (pc.horizon, n, cfg.model.action_dim)).astype(np.float32), key]
+              for o, key in zip(observations, keys)]
+    reference = [np.asarray(v) for v in map(jax.jit(values), *zip(*inputs))]
+    exported = export_stablehlo(values, *inputs[0])
+    runners = {"stablehlo": lambda: load_runtime("jax", exported.call),
+               "onnx": lambda: load_runtime("onnxruntime", export_onnx(values, *inputs[0])),
+               "iree": lambda: load_runtime("iree", compile_iree(exported))}
+    ranked = [np.sort(v)[::-1] for v in reference]
+    gaps = np.array([r[k - 1] - r[k] for r in ranked]) if k < n else np.full(len(ranked), np.inf)
+    out = {"sequences": n, "observations": len(observations), "elites": k,
+           "value_scale": float(np.median(np.abs(np.concatenate(reference)))),
+           "elite_boundary_gap": {"min": float(gaps.min()), "median": float(np.median(gaps))}, "formats": {}}
+    elite_set = [set(np.argsort(-v, kind="stable")[:k]) for v in reference]
+    for fmt in formats:
+        run = runners[fmt]()
+        got = [run(*x)[0] for x in inputs]
+        diff = np.array([np.abs(g - r).max() for g, r in zip(got, reference)])
+        out["formats"][fmt] = {
+            "max_abs_difference": float(diff.max()),
+            "max_relative_difference": float(max(np.max(np.abs(g - r) / np.maximum(np.abs(r), 1.0))
+                                                 for g, r in zip(got, reference))),
+            "observations_gap_below_difference": int((gaps <= diff).sum()),
+            "elite_set_differs": int(sum(set(np.argsort(-g, kind="stable")[:k]) != e for g, e in zip(got, elite_set))),
+        }
+    return out
+
+
 def build_parser():
     p = cli.parser("python -m experiments.export", __doc__)
     cli.add_out(p, "the exported files, recorded.npz and results.json")
@@ -197,6 +246,7 @@ def run(args) -> dict:
     np.savez_compressed(out / "recorded.npz", **{f"input_{n}": np.stack([x[i] for x in inputs])
                                                   for i, n in enumerate(step.input_names)},
                         **{f"jax_{n}": np.stack([y[i] for y in reference]) for i, n in enumerate(step.output_names)})
+    values = value_parity(cfg, params, observations, args.seed, args.formats) if args.controller == "plan" else None
     result = {
         "controller": args.controller,
         **info,
@@ -208,6 +258,7 @@ def run(args) -> dict:
         "recorded": {"path": cli.display_path(out / "recorded.npz"), "steps": args.steps, "seed": args.seed},
         "tolerance": args.tolerance,
         "formats": report,
+        **({} if values is None else {"value_parity": values}),
         "versions": package_versions(),
     }
     atomic_write_json(out / "results.json", result)
@@ -219,6 +270,13 @@ def run(args) -> dict:
         print(f"{fmt:<16} {r['bytes']:>10,} {r['export_s']:>10.1f} {'-' if err is None else f'{err:.1e}':>11} "
               f"{'-' if over is None else f'{over}/{args.steps}':>11}  "
               f"{'ok' if r.get('parity_ok') else r.get('parity', 'FAIL')}")
+    if values is not None:
+        print(f"Eq. 6 values alone ({values['sequences']} random sequences per observation, |V| ~ "
+              f"{values['value_scale']:.0f}; JAX's gap at elite {values['elites']}: median "
+              f"{values['elite_boundary_gap']['median']:.1e}, min {values['elite_boundary_gap']['min']:.1e}):")
+        for fmt, v in values["formats"].items():
+            print(f"  {fmt:<14} max |dV| {v['max_abs_difference']:.1e} (relative {v['max_relative_difference']:.1e}), "
+                  f"elite set differs on {v['elite_set_differs']}/{values['observations']}")
     print(f"wrote {out / 'results.json'}")
     failed = [f for f, r in report.items() if r.get("parity_ok") is False]
     if failed:

@@ -115,6 +115,10 @@ def test_cli_exports_a_saved_agent_and_rejects_bad_input(tmp_path, capsys):
     stablehlo = result["formats"]["stablehlo"]
     assert stablehlo["parity_ok"] and stablehlo["steps_over_tolerance"] == 0 and Path(stablehlo["path"]).is_file()
     assert list(stablehlo["max_abs_difference_by_output"]) == ["action", "next_mean", "next_first"]
+    values = result["value_parity"]  # the planner's Eq. 6 alone, the same program: no difference, same elites
+    assert values["sequences"] == CFG.planner.num_samples + CFG.planner.num_pi_trajs and values["observations"] == 2
+    assert values["formats"]["stablehlo"]["max_abs_difference"] == 0.0
+    assert values["formats"]["stablehlo"]["elite_set_differs"] == 0 and values["elite_boundary_gap"]["min"] >= 0
     assert [i["name"] for i in result["inputs"]] == ["obs", "mean", "first", "key"]
     recorded = np.load(out / "recorded.npz")
     assert recorded["input_obs"].shape == (2, *CFG.model.obs_shape) and recorded["jax_action"].shape == (2, 1)
