@@ -490,7 +490,9 @@ def print_summary(result: dict) -> None:
         lat = result["latency"]
         print(f"latency budget {lat['budget_ms']:g} ms: predicted {lat['predicted_ms']:.3f} ms, measured p50 "
               f"{lat['measured_p50_ms']:.3f} ms (dense {lat['dense_measured_p50_ms']:.3f} ms) -> "
-              f"{'meets it' if lat['meets_budget'] else 'MISSES it'}")
+              f"{'meets it' if lat['meets_budget'] else 'MISSES it'}; this machine runs the dense controller at "
+              f"{lat['speed_vs_profile']:.2f} x the profiled latency, at the profiled speed it "
+              f"{'meets' if lat['meets_budget_at_profile_speed'] else 'misses'} it")
     nonzero = {k: round(c, 3) for k, c in result["coefficients"].items() if c > 0}
     print("coefficients:", nonzero or "none")
     print("found (feasible in the search and stable on the selection episodes):", "yes" if result["found"] else "NO")

@@ -56,3 +56,6 @@ def test_latency_model_file_and_check_of_the_saved_controller(tmp_path):
     assert check["predicted_ms"] < model.dense_ms
     assert 0 < check["measured_p50_ms"] <= check["measured_p90_ms"] and check["meets_budget"]
     assert check["dense_measured_p50_ms"] > 0 and check["runtime"] == "jax"
+    assert check["speed_vs_profile"] == pytest.approx(check["dense_measured_p50_ms"] / check["model_dense_ms"])
+    assert check["meets_budget_at_profile_speed"] == (
+        check["measured_p50_ms"] / check["speed_vs_profile"] <= check["budget_ms"])

@@ -81,13 +81,20 @@ def measured_latency_ms(cfg: TDMPCConfig, params, controller: str, reps: int, se
 
 def latency_check(cfg: TDMPCConfig, params, groups: GroupSet, c, controller: str, model: LatencyModel,
                   budget_ms: float, reps: int | None = None) -> dict:
-    """The controller pruned with ``c``: its predicted and measured latency against ``budget_ms``."""
+    """The controller pruned with ``c``: its predicted and measured latency against ``budget_ms``.
+
+    ``meets_budget`` judges the measured p50 as it is. A machine whose speed drifts (shared or throttled CPUs) can
+    miss by its drift alone, so the dense controller is timed in the same check: ``speed_vs_profile`` is its measured
+    latency over the model's dense latency, and ``meets_budget_at_profile_speed`` judges the measured p50 divided by
+    it, i.e. at the speed the latency model was profiled at."""
     small_cfg, small = compacted_agent(cfg, params, groups, c)
     reps = reps or (10 if controller == "plan" else 200)
     measured = measured_latency_ms(small_cfg, small, controller, reps)
     dense = measured_latency_ms(cfg, params, controller, reps)
     predicted = float(model.predict(groups, np.asarray(c, np.float32)))
+    speed = dense["p50_ms"] / model.dense_ms
     return {"budget_ms": budget_ms, "predicted_ms": predicted, "measured_p50_ms": measured["p50_ms"],
             "measured_p90_ms": measured["p90_ms"], "dense_measured_p50_ms": dense["p50_ms"],
             "model_dense_ms": model.dense_ms, "meets_budget": bool(measured["p50_ms"] <= budget_ms),
+            "speed_vs_profile": speed, "meets_budget_at_profile_speed": bool(measured["p50_ms"] / speed <= budget_ms),
             "runtime": "jax", "reps": reps, "model_info": {k: v for k, v in model.info if k != "machine"}}
