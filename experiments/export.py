@@ -148,12 +148,13 @@ def export_all(step, example: list[np.ndarray], out: Path, formats, cross: list[
     return report, artifacts
 
 
+FORMAT_RUNTIMES = {"stablehlo": "jax", "onnx": "onnxruntime", "iree": "iree"}
+
+
 def check_parity(artifacts: dict, inputs: list, reference: list) -> dict:
     """Each format's outputs on the recorded inputs vs JAX's: ``{format: differences (steps, outputs)}``."""
-    runners = {"stablehlo": load_runtime("jax", artifacts["stablehlo"]) if "stablehlo" in artifacts else None,
-               "onnx": load_runtime("onnxruntime", artifacts["onnx"]) if "onnx" in artifacts else None,
-               "iree": load_runtime("iree", artifacts["iree"]) if "iree" in artifacts else None}
-    return {fmt: differences(reference, [run(*x) for x in inputs]) for fmt, run in runners.items() if run is not None}
+    runners = {fmt: load_runtime(FORMAT_RUNTIMES[fmt], artifacts[fmt]) for fmt in FORMAT_RUNTIMES if fmt in artifacts}
+    return {fmt: differences(reference, [run(*x) for x in inputs]) for fmt, run in runners.items()}
 
 
 def value_parity(cfg, params, observations: np.ndarray, seed: int, formats) -> dict:
@@ -179,9 +180,8 @@ def value_parity(cfg, params, observations: np.ndarray, seed: int, formats) -> d
               for o, key in zip(observations, keys)]
     reference = [np.asarray(v) for v in map(jax.jit(values), *zip(*inputs))]
     exported = export_stablehlo(values, *inputs[0])
-    runners = {"stablehlo": lambda: load_runtime("jax", exported.call),
-               "onnx": lambda: load_runtime("onnxruntime", export_onnx(values, *inputs[0])),
-               "iree": lambda: load_runtime("iree", compile_iree(exported))}
+    build = {"stablehlo": lambda: exported.call, "onnx": lambda: export_onnx(values, *inputs[0]),
+             "iree": lambda: compile_iree(exported)}
     ranked = [np.sort(v)[::-1] for v in reference]
     gaps = np.array([r[k - 1] - r[k] for r in ranked]) if k < n else np.full(len(ranked), np.inf)
     out = {"sequences": n, "observations": len(observations), "elites": k,
@@ -189,9 +189,9 @@ def value_parity(cfg, params, observations: np.ndarray, seed: int, formats) -> d
            "elite_boundary_gap": {"min": float(gaps.min()), "median": float(np.median(gaps))}, "formats": {}}
     elite_set = [set(np.argsort(-v, kind="stable")[:k]) for v in reference]
     for fmt in formats:
-        run = runners[fmt]()
+        run = load_runtime(FORMAT_RUNTIMES[fmt], build[fmt]())
         got = [run(*x)[0] for x in inputs]
-        diff = np.array([np.abs(g - r).max() for g, r in zip(got, reference)])
+        diff = differences([[r] for r in reference], [[g] for g in got])[:, 0]
         out["formats"][fmt] = {
             "max_abs_difference": float(diff.max()),
             "max_relative_difference": float(max(np.max(np.abs(g - r) / np.maximum(np.abs(r), 1.0))
@@ -223,7 +223,7 @@ def build_parser():
 def run(args) -> dict:
     if args.cross_compile and "iree" not in args.formats:
         raise ValueError("--cross-compile needs the iree format")
-    missing = missing_runtimes([{"onnx": "onnxruntime", "iree": "iree"}.get(f, f) for f in args.formats])
+    missing = missing_runtimes([FORMAT_RUNTIMES[f] for f in args.formats])
     if missing:
         raise ValueError(f"missing packages {missing}: pip install 'compact_jax[deploy]'")
     cfg, params, info = load_controller_model(args.model)
