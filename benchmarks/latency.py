@@ -373,7 +373,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--models", nargs="+", default=[],
                    help="saved controllers to time as well: agent checkpoint folders (e.g. OUT/pruned_model of "
                         "experiments.sparsity_target / stability_boundary)")
-    p.add_argument("--sparsities", type=float, nargs="*", default=[20.0, 40.0],
+    p.add_argument("--sparsities", type=cli.finite_float, nargs="*", default=[20.0, 40.0],
                    help="sweep: target sparsities (percent of all parameters, component groups) to compact the "
                         "dense agent at")
     p.add_argument("--round-kept", type=int, default=16,

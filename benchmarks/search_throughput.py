@@ -117,9 +117,12 @@ def verdict_check(problems: dict[str, Problem], episodes: int, seed: int) -> dic
 
 
 def run(args):
+    if args.controller != "plan" and (args.planner != "full" or args.matmul != ["float32"] or args.verdict_check):
+        raise ValueError("--planner, --matmul and --verdict-check apply to --controller plan")
+    if max(args.blocks) > min(args.population):  # a block holds ceil(P / blocks) >= 1 controllers (in_blocks)
+        raise ValueError(f"--blocks {max(args.blocks)} exceeds the population {min(args.population)}: each block "
+                         "needs at least one controller")
     cli.agent_env(args)  # refuses an --integrator other than the agent's
-    if args.controller != "plan" and (args.matmul != ["float32"] or args.verdict_check):
-        raise ValueError("--matmul and --verdict-check apply to --controller plan")
     problem = load_problem(args.checkpoint, controller=args.controller)
     problems = {"float32": problem}
     if args.controller == "plan":

@@ -28,6 +28,7 @@ Paths written into ``results.json`` go through ``display_path``: relative to the
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -108,8 +109,12 @@ def add_out(p: argparse.ArgumentParser, help: str) -> None:
     p.add_argument("--out", required=True, help=f"output folder (required): {help}")
 
 
+SEED_MAX = 2**32 - 1  # jax.random.PRNGKey without x64 keeps 32 bits (2**32 is seed 0's key); >= 2**63 overflows
+
+
 def add_seed(p: argparse.ArgumentParser, default: int = 0, help: str = "PRNG seed") -> None:
-    p.add_argument("--seed", type=int, default=default, help=f"{help} (default {default})")
+    """``--seed``, refused outside [0, ``SEED_MAX``] (where distinct seeds give distinct PRNG keys)."""
+    p.add_argument("--seed", type=prng_seed, default=default, help=f"{help} (default {default})")
 
 
 def add_no_progress(p: argparse.ArgumentParser) -> None:
@@ -134,18 +139,43 @@ def add_integrator(p: argparse.ArgumentParser, agent: bool, help: str | None = N
 
 def add_positive(p: argparse.ArgumentParser, flag: str, default, help: str, *, minimum: int = 1,
                  nargs: str | None = None, kind=int) -> None:
-    """A numeric flag refused (as bad input, before any work) below ``minimum``."""
+    """A numeric flag refused (as bad input, before any work) below ``minimum`` (``number``)."""
+    p.add_argument(flag, type=number(kind, minimum=minimum), default=default, nargs=nargs, help=help)
 
-    def checked(text: str):
+
+# -- numeric argparse types: bad values (nan and inf too) are refused as bad input, before any work ------------
+def number(kind: Callable[[str], Any] = float, *, minimum=None, above=None, maximum=None) -> Callable[[str], Any]:
+    """The argparse type of a numeric flag: ``kind(text)``, finite, and ``>= minimum``, ``> above``, ``<= maximum``
+    (each where given); anything else is ``error: argument --flag: ...``."""
+    low = f"[{minimum}" if minimum is not None else None if above is None else f"({above}"
+    if low is not None and maximum is not None:
+        wanted = f"in {low}, {maximum}]"
+    elif low is not None:
+        wanted = f">= {minimum}" if minimum is not None else f"> {above}"
+    else:
+        wanted = f"<= {maximum}"
+
+    def parse(text: str):
         try:
             value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"takes a number, got {text!r}") from None
-        if not value >= minimum:
-            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {text}")
+            raise argparse.ArgumentTypeError(f"takes {'an integer' if kind is int else 'a number'}, got {text!r}"
+                                             ) from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+        if ((minimum is not None and not value >= minimum) or (above is not None and not value > above)
+                or (maximum is not None and not value <= maximum)):
+            raise argparse.ArgumentTypeError(f"must be {wanted}, got {text}")
         return value
 
-    p.add_argument(flag, type=checked, default=default, nargs=nargs, help=help)
+    return parse
+
+
+finite_float = number(float)  # any finite float
+positive_float = number(float, above=0)  # > 0: a learning rate, a time budget, a step size
+non_negative_float = number(float, minimum=0)  # >= 0: a ridge, a tolerance, a weight
+fraction = number(float, minimum=0, maximum=1)  # in [0, 1]: a sparsity, a coefficient
+prng_seed = number(int, minimum=0, maximum=SEED_MAX)  # the type of --seed (add_seed)
 
 
 def percentages(flag: str) -> Callable[[str], list[float]]:

@@ -65,7 +65,10 @@ from compact_jax.search.objective import TARGET, Objective
 from compact_jax.search.finetune import finetune_pruned
 from compact_jax.search.planners import PLANNERS, agent_planner, planner_config, planner_entry, with_planner
 from compact_jax.search.problem import Layout, Problem, certified_starts, load_problem, with_base
-from compact_jax.search.select import Verification, search_candidates, search_result, select_candidate, verify
+from compact_jax.lyapunov.verdict import VerdictConfig, episodes_for_risk
+from compact_jax.search.boundary import CurvePoint, back_off, boundary_curve, with_margins
+from compact_jax.search.select import (SELECTION_STREAM, Verification, search_candidates, search_result,
+                                       select_candidate, verify)
 from compact_jax.search.state import CHECKPOINT_DIR, SearchState, require_checkpoint
 from compact_jax.tdmpc.config import MATMULS
 from compact_jax.tdmpc.rollout import CONTROLLERS
@@ -111,7 +114,7 @@ def add_pruning_args(p: argparse.ArgumentParser) -> None:
                    help="what the layers reading a removed unit do: lstsq (default: refit their kept weights and "
                         "bias by ridge least squares on calibration data, per candidate), mean (fold the unit's mean "
                         "into the bias) or none (zero it)")
-    p.add_argument("--ridge", type=float, default=DEFAULT_RIDGE,
+    p.add_argument("--ridge", type=cli.non_negative_float, default=DEFAULT_RIDGE,
                    help=f"ridge of the lstsq refit, relative to the mean input variance (default {DEFAULT_RIDGE})")
     cli.add_positive(p, "--calibration-episodes", 32,
                      "dense closed-loop episodes whose states calibrate compensation and importance (default 32)")
@@ -139,7 +142,7 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=preset_names(SearchConfig), default="cpu",
                    help="search size: cpu (population 32, 20 generations, 3 episodes), gpu (256, 40, 5), cpu_plan "
                         "(8, 8, 2: --planner light on a CPU), gpu_plan (128, 20, 4) or tiny")
-    p.add_argument("--time-budget", type=float, default=None,
+    p.add_argument("--time-budget", type=cli.positive_float, default=None,
                    help="seconds: stop the search (checkpointed) before a generation that would end later; continue "
                         "with --resume")
     cli.add_positive(p, "--blocks", None, "evaluate each population in this many blocks, one per device where there "
@@ -147,14 +150,25 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--population", type=int, default=None, help="controllers per generation (overrides preset)")
     p.add_argument("--generations", type=int, default=None, help="CMA-ES generations (overrides preset)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per controller in the search (overrides)")
-    p.add_argument("--std-init", type=float, default=None, help="CMA-ES initial step size in sample units")
-    cli.add_positive(p, "--select-episodes", 20,
-                     "fresh episodes on which each generation's best feasible controller is re-judged to pick the "
-                     "result (default 20: with 10 the pick at the boundary held on only 16 of 20 verification "
-                     "episodes)")
-    cli.add_positive(p, "--verify-episodes", 20,
-                     "other fresh episodes on which the picked controller and the dense one are compared (default 20)")
-    p.add_argument("--max-coefficient", type=float, default=0.95,
+    p.add_argument("--std-init", type=cli.positive_float, default=None, help="CMA-ES initial step size in sample units")
+    cli.add_positive(p, "--select-episodes", 30,
+                     "fresh episodes on which each generation's best feasible controller is tested, dropped at its "
+                     "first failure (default 30)")
+    cli.add_positive(p, "--verify-episodes", 100,
+                     "other fresh episodes on which the pick and the dense loop are compared with the full verdict "
+                     "(default 100; at least the count --risk needs: 59 at 0.05)")
+    p.add_argument("--risk", type=cli.fraction, default=0.05,
+                   help="stated risk: stable means the 95 %% Clopper-Pearson lower bound of the certified rate (on the "
+                        "starts where the dense loop is certified) is >= 1 - risk (default 0.05)")
+    cli.add_positive(p, "--curve-episodes", 20,
+                     "fresh episodes per grid point of the boundary curve (default 20; rates with their intervals)")
+    p.add_argument("--verdict", choices=preset_names(VerdictConfig), default="default",
+                   help="the verdict episodes' phases (compact_jax.lyapunov.verdict): default (task 125 + hold 100 + "
+                        "a 1 rad/s kick and 75 steps to recover) or tiny (tests)")
+    p.add_argument("--back-off-resolution", type=cli.fraction, default=0.01,
+                   help="when the pick fails its verification, bisect toward the dense loop to this sparsity "
+                        "resolution (fraction of TOLD, default 0.01)")
+    p.add_argument("--max-coefficient", type=cli.number(float, above=0, maximum=1), default=0.95,
                    help="largest coefficient of a searched group (default 0.95; 1 would cut all but one unit)")
     add_pruning_args(p)
     cli.add_positive(p, "--finetune-steps", 0,
@@ -171,7 +185,7 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
                      "channels than at 17-31; rounding up only brings units back; 1: no rounding)")
     p.add_argument("--round-groups", nargs="+", default=["encoder/Conv_*"],
                    help="shell patterns of the group names --round-kept applies to (default: the encoder convs)")
-    p.add_argument("--latency-budget-ms", type=float, default=None,
+    p.add_argument("--latency-budget-ms", type=cli.positive_float, default=None,
                    help="only controllers whose predicted batch-1 latency is within this many ms are feasible; the "
                         "saved one is timed too (needs --latency-model)")
     p.add_argument("--latency-model", default=None,
@@ -203,10 +217,37 @@ def check_search_input(args) -> SearchConfig:
         raise ValueError(f"--blocks {config.blocks} exceeds the population {config.population}")
     if args.time_budget is not None and not args.time_budget > 0:
         raise ValueError(f"--time-budget must be > 0, got {args.time_budget}")
+    verdict_config(args)
     if args.resume:
         require_checkpoint(Path(args.out) / "search")
     latency_model(args)
     return config
+
+
+def verdict_config(args) -> VerdictConfig:
+    """The verdict of ``--risk``; ``ValueError`` when ``--verify-episodes`` cannot reach it."""
+    if not (0 < args.risk < 1):
+        raise ValueError(f"--risk must be in (0, 1), got {args.risk}")
+    if not (0 < args.back_off_resolution < 1):
+        raise ValueError(f"--back-off-resolution must be in (0, 1), got {args.back_off_resolution}")
+    verdict = from_preset(VerdictConfig, args.verdict).replace(risk=args.risk)
+    need = episodes_for_risk(args.risk)
+    if args.verify_episodes < need:
+        raise ValueError(f"--verify-episodes {args.verify_episodes} cannot show risk {args.risk}: even with no "
+                         f"failure that needs {need} episodes (or a larger --risk)")
+    return verdict
+
+
+def deployed(evaluate, round_to):
+    """``evaluate`` of the deployable (rounded) coefficients of each row."""
+    return lambda c: evaluate(np.stack([round_to(ci) for ci in np.asarray(c, np.float32)]))
+
+
+def rounder(args, problem: Problem):
+    """Coefficients -> the deployable ones (``--round-kept``), or None."""
+    if args.round_kept <= 1:
+        return None
+    return lambda c: round_kept_units(problem.groups, c, args.round_kept, tuple(args.round_groups))
 
 
 def latency_model(args, problem: Problem | None = None):
@@ -312,10 +353,13 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
     last = rounds[-1]
     selection, before, tuned = last["selection"], last["verification"], last["finetuned"]
     after = last.get("after")
-    c = selection.coefficients
+    final = before if after is None else after
+    boundary = find_boundary(args, last["verifier"], selection, final, allow_back_off=tuned is None)
+    c, final = boundary["coefficients"], boundary["verification"]
+    if boundary["backed_off"]:
+        tuned = None  # the fine-tuned controller is the pick's; the one saved is the verified probe
     model_dir, widths = save_model(out / "pruned_model", last["verifier"], c, tuned)
     round_kept = {"multiple": args.round_kept, "groups": list(args.round_groups)} if args.round_kept > 1 else None
-    final = before if after is None else after
     result = {
         "experiment": name,
         "seed": args.seed,
@@ -323,7 +367,13 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
         "checkpoint": cli.display_path(problem.checkpoint),
         "searched_with": planner_entry(problem, args.planner),
         "verified_with": planner_entry(last["verifier"], args.verify_planner),
-        **search_result(problem, objective, config, last["search"], selection, final, certification, round_kept),
+        **search_result(problem, objective, config, last["search"], selection, final, certification, round_kept,
+                        c=c, candidate=boundary["candidate"]),
+        "risk": args.risk,
+        "max_stable_sparsity": boundary["max_stable_sparsity"],
+        "backed_off": boundary["backed_off"],
+        "fallbacks": boundary["fallbacks"],
+        "boundary_curve": boundary["curve"],
         "pruning": {**(problem.pruning_info or {}), "consumer_error": consumer_errors(problem, c)},
         "finetune": {"steps": args.finetune_steps, "before": before.to_dict(),
                      "after": None if after is None else after.to_dict(),
@@ -339,6 +389,60 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
         "wall_s": round(time.perf_counter() - t_start, 1),
     }
     return Experiment(result, last["search"], objective, final, out)
+
+
+def find_boundary(args, problem: Problem, selection, verified: Verification, allow_back_off: bool = True
+                  ) -> dict[str, Any]:
+    """The verified controller and the curve around it. ``verified``: the pick's verification (a fine-tuned pick is
+    not backed off: ``allow_back_off`` False). If the pick failed: the other candidates that passed selection, best
+    score first (up to 3, each on fresh starts), then the bisection toward the dense loop (``boundary.back_off``);
+    the grid of the segment to the pick (``boundary.boundary_curve``) and every point's disturbance margin."""
+    verdict, round_to = verdict_config(args), rounder(args, problem)
+    c_pick = selection.coefficients
+    chosen, backed_off, fallbacks, probes, candidate = None, False, [], [], selection.pick
+    pick = CurvePoint(1.0, c_pick, selection.sparsity, verified, "pick")
+    if not verified.stable and allow_back_off:
+        order = [i for i in np.argsort(-selection.candidates.sparsity) if selection.ok[i] and i != selection.pick]
+        for n, i in enumerate(order[:3]):
+            c_i = selection.candidates.coefficients[i]
+            v_i = verify(problem, c_i, args.seed, args.verify_episodes, verdict=verdict,
+                         stream=SELECTION_STREAM + 100 + n)
+            fallbacks.append({"sparsity": float(selection.candidates.sparsity[i]), "stable": v_i.stable,
+                              "episodes": v_i.episodes, "certified_rate": v_i.pruned_stable_on_certified})
+            if v_i.stable:
+                chosen = CurvePoint(1.0, c_i, float(selection.candidates.sparsity[i]), v_i, "fallback")
+                candidate = int(i)
+                break
+        if chosen is None:
+            best, probes = back_off(problem, c_pick, args.seed, args.verify_episodes, verdict, round_to,
+                                    args.back_off_resolution)
+            chosen, candidate = best, None
+        backed_off = True
+    else:
+        chosen = pick
+    grid = boundary_curve(problem, c_pick, args.seed, args.curve_episodes, verdict, round_to)
+    points = grid + [pick] + probes + ([chosen] if chosen is not None and
+                                                                    chosen.kind == "fallback" else [])
+    dense_margin, points = with_margins(problem, points, args.seed, verdict)
+    if chosen is not None:
+        chosen = next(p for p in points if p.kind == chosen.kind and p.alpha == chosen.alpha
+                      and p.sparsity == chosen.sparsity)
+    if chosen is None:  # nothing passed: the dense loop is the answer (its own verification, the pick's dense rows)
+        zero = np.zeros_like(np.asarray(c_pick, np.float32))
+        chosen = CurvePoint(0.0, zero, 0.0, pick.verification, "dense")
+    dense_v = pick.verification.dense
+    dense_row = {"alpha": 0.0, "sparsity": 0.0, "kind": "dense", "episodes": dense_v["episodes"],
+                 "certified_rate": dense_v["certified"]["rate"], "certified_interval": dense_v["certified"]["interval"],
+                 "settled_rate": dense_v["settled"]["rate"], "return_mean": dense_v["return_mean"],
+                 "dense_return_mean": dense_v["return_mean"], "stable": True, "stopped_early": False,
+                 "margin": dense_margin}
+    curve = sorted([dense_row] + [p.to_dict() for p in points], key=lambda r: (r["alpha"], r["kind"]))
+    verification = chosen.verification if chosen.verification.margin is not None else \
+        chosen.verification.with_margin({"dense": dense_margin, "pruned": dense_margin})
+    return {"coefficients": np.asarray(chosen.coefficients, np.float32), "verification": verification,
+            "max_stable_sparsity": chosen.sparsity if verification.stable or chosen.kind == "dense" else None,
+            "backed_off": backed_off, "fallbacks": fallbacks, "curve": curve, "kind": chosen.kind,
+            "candidate": candidate if chosen.kind in ("pick", "fallback") else None}
 
 
 def consumer_errors(problem: Problem, c) -> dict | None:
@@ -367,12 +471,16 @@ def search_round(args, problem: Problem, objective: Objective, config: SearchCon
     stops the search."""
     evaluate = make_evaluator(problem.params, problem.v_variables, keys, problem.setup, problem.compensation,
                               problem.base)
+    round_to = rounder(args, problem)
+    if round_to is not None:  # search over what is deployed: the fitness (and a target band) see rounded widths
+        evaluate = deployed(evaluate, round_to)
     if latency is not None:
         evaluate = with_predicted_latency(evaluate, latency, problem.groups)
     resume = args.resume and (here / "search" / CHECKPOINT_DIR).is_dir()
     # The controller and its planner settings belong to the search: a resumed search must judge as it began.
     settings = {"pruning": {"importance": args.importance, "compensation": args.compensation, "ridge": args.ridge,
-                            "calibration_episodes": args.calibration_episodes, "round": index + 1},
+                            "calibration_episodes": args.calibration_episodes, "round": index + 1,
+                            "round_kept": [args.round_kept, list(args.round_groups)]},
                 "searched_with": planner_entry(problem, args.planner)}
     search = run_cmaes(evaluate, problem.space, objective, config, args.seed, c0, checkpoint_dir=here / "search",
                        resume=resume, progress=not args.no_progress, extra_settings=settings,
@@ -382,8 +490,9 @@ def search_round(args, problem: Problem, objective: Objective, config: SearchCon
     verifier = verification_problem(args, problem)
     candidates = search_candidates(problem, search, args.round_kept if args.round_kept > 1 else None,
                                    tuple(args.round_groups))
-    selection = select_candidate(problem, objective, candidates, args.seed, args.select_episodes)
-    verification = verify(verifier, selection.coefficients, args.seed, args.verify_episodes)
+    verdict = verdict_config(args)
+    selection = select_candidate(problem, objective, candidates, args.seed, args.select_episodes, verdict)
+    verification = verify(verifier, selection.coefficients, args.seed, args.verify_episodes, verdict=verdict)
     step = {"search": search, "selection": selection, "verification": verification, "finetuned": None,
             "verifier": verifier}
     if args.finetune_steps > 0:
@@ -391,7 +500,7 @@ def search_round(args, problem: Problem, objective: Objective, config: SearchCon
                                 args.seed, here / "finetune", resume=args.resume, progress=not args.no_progress,
                                 settings=settings)
         step.update(finetuned=tuned, after=verify(verifier, selection.coefficients, args.seed, args.verify_episodes,
-                                                  controller=tuned.expanded))
+                                                  controller=tuned.expanded, verdict=verdict))
     return step
 
 
@@ -457,7 +566,41 @@ def write_outputs(experiment: Experiment, args) -> None:
                   {"dense": {"v": verification.v[0], "angle": verification.angle[0]},
                    pruned: {"v": verification.v[1], "angle": verification.angle[1]}},
                   {"dense": "tab:blue", pruned: "tab:orange"},
-                  f"V on {args.verify_episodes} verification episodes ({args.controller})")
+                  f"V on {verification.episodes} verification episodes ({args.controller})")
+    plot_boundary_curve(out / "boundary_curve.png", result["boundary_curve"], result["max_stable_sparsity"],
+                        result["risk"])
+
+
+def plot_boundary_curve(path: Path, curve: list[dict], chosen: float | None, risk: float) -> None:
+    """The segment from the dense loop to the pick (COM-PACT's Table 3 along the found direction): certified rate
+    with its 95 % interval, settled rate and return against sparsity; the margin on a second panel."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = sorted(curve, key=lambda r: r["sparsity"])
+    x = np.asarray([100 * r["sparsity"] for r in rows])
+    rate = np.asarray([np.nan if r["certified_rate"] is None else r["certified_rate"] for r in rows])
+    lo = np.asarray([r["certified_interval"][0] for r in rows])
+    hi = np.asarray([r["certified_interval"][1] for r in rows])
+    fig, (ax, ax_m) = plt.subplots(1, 2, figsize=(11, 4))
+    ax.errorbar(x, rate, yerr=[np.nan_to_num(rate - lo), np.nan_to_num(hi - rate)], fmt="o-", capsize=3,
+                label="certified (95 % CI)")
+    ax.plot(x, [r["settled_rate"] for r in rows], "s--", label="settled (angle)")
+    ax.axhline(1 - risk, color="k", ls=":", lw=0.8, label=f"1 - risk = {1 - risk:g}")
+    if chosen is not None:
+        ax.axvline(100 * chosen, color="tab:green", ls=":", label="max stable sparsity")
+    ax.set(xlabel="sparsity (% of TOLD)", ylabel="rate", ylim=(-0.05, 1.05), title="along the found direction")
+    ax.legend(fontsize=7)
+    ax_r = ax.twinx()
+    ax_r.plot(x, [r["return_mean"] for r in rows], "^:", color="tab:gray")
+    ax_r.set(ylabel="return (grey)")
+    ax_m.plot(x, [np.nan if r["margin"] is None else r["margin"]["kick"] for r in rows], "o-")
+    ax_m.set(xlabel="sparsity (% of TOLD)", ylabel="largest kick recovered from (rad/s)", title="disturbance margin")
+    fig.tight_layout()
+    atomic_savefig(fig, path)
+    plt.close(fig)
 
 
 def finish(result: dict, *more_lines: str) -> dict:
@@ -473,15 +616,30 @@ def finish(result: dict, *more_lines: str) -> dict:
 
 def print_summary(result: dict) -> None:
     v = result["verification"]
-    print(f"{'controller':<10} {'sparsity':>9} {'ctrl sparsity':>13} {'stable (verify)':>15} {'violations':>10} "
-          f"{'return':>7}")
-    for label, m, s, cs in (("dense", v["dense"], 0.0, 0.0),
-                            ("pruned", v["pruned"], result["sparsity"], result["controller_sparsity"])):
-        print(f"{label:<10} {100 * s:>8.2f}% {100 * cs:>12.2f}% {m['stable_fraction']:>15.2f} "
-              f"{m['violations']:>10} {m['return_mean']:>7.1f}")
-    print(f"pruned stable on {v['pruned_stable_on_certified']:.2f} of the {v['dense_certified_episodes']} "
-          f"verification episodes where V certifies the dense loop -> {'stable' if result['stable'] else 'NOT stable'}"
-          f"; stable fraction {'>=' if v['no_worse_than_dense'] else '<'} the dense one's")
+    margin = v.get("margin") or {}
+    print(f"{'controller':<10} {'sparsity':>9} {'ctrl sparsity':>13} {'certified':>10} {'settled':>8} {'return':>7} "
+          f"{'margin':>7}")
+    for label, m, s, cs, mg in (("dense", v["dense"], 0.0, 0.0, margin.get("dense")),
+                                ("pruned", v["pruned"], result["sparsity"], result["controller_sparsity"],
+                                 margin.get("pruned"))):
+        kick = "-" if mg is None else f"{mg['kick']:g}"
+        print(f"{label:<10} {100 * s:>8.2f}% {100 * cs:>12.2f}% {m['stable_fraction']:>10.2f} "
+              f"{m['settled_fraction']:>8.2f} {m['return_mean']:>7.1f} {kick:>7}")
+    print(f"verdict ({v['episodes']} fresh verification episodes, risk {result['risk']}): {result['verdict']}")
+    if result.get("backed_off"):
+        print(f"the search's pick ({100 * result['selection']['picked_sparsity']:.2f} %) failed its verification: "
+              f"{len(result['fallbacks'])} other candidate(s) tried, then backed off along the segment to the dense "
+              f"loop -> {100 * result['sparsity']:.2f} %")
+    print("boundary curve (alpha: sparsity, certified [95 % interval], settled, return, margin rad/s):")
+    for r in result["boundary_curve"]:
+        lo, hi = r["certified_interval"]
+        mg = "-" if r["margin"] is None else f"{r['margin']['kick']:g}"
+        rate = "-" if r["certified_rate"] is None else f"{r['certified_rate']:.2f}"
+        print(f"  {r['alpha']:>5.3f} {r['kind']:<8} {100 * r['sparsity']:>6.2f} %  {rate} [{lo:.2f}, {hi:.2f}] "
+              f"settled {r['settled_rate']:.2f}  return {r['return_mean']:.1f}  margin {mg}"
+              f"  ({r['episodes']} ep{', stopped early' if r['stopped_early'] else ''})")
+    mss = result["max_stable_sparsity"]
+    print(f"max stable sparsity: {'none' if mss is None else f'{100 * mss:.2f} % of TOLD'}")
     if result.get("round_kept"):
         r = result["round_kept"]
         print(f"kept units of {', '.join(r['groups'])} rounded up to multiples of {r['multiple']}: sparsity "

@@ -63,7 +63,8 @@ def build_parser():
                    help=f"compensations compared (comma-separated, of {', '.join(COMPENSATIONS)}; default none,lstsq)")
     p.add_argument("--importance", choices=SEARCH_IMPORTANCE, default="obs",
                    help="unit importance that orders pruning within a group (default obs)")
-    p.add_argument("--ridge", type=float, default=DEFAULT_RIDGE, help=f"ridge of the lstsq refit (default {DEFAULT_RIDGE})")
+    p.add_argument("--ridge", type=cli.non_negative_float, default=DEFAULT_RIDGE,
+                   help=f"ridge of the lstsq refit (default {DEFAULT_RIDGE})")
     cli.add_positive(p, "--calibration-episodes", 32, "dense closed-loop episodes for calibration (default 32)")
     cli.add_positive(p, "--episodes", 16, "episodes per controller (verification starts; default 16)")
     cli.add_positive(p, "--batch", 24, "controllers evaluated per vmapped call (default 24)")

@@ -215,7 +215,8 @@ def build_parser():
     p.add_argument("--cross-compile", nargs="*", choices=sorted(CROSS_TARGETS), default=[],
                    help="also compile the IREE module for these boards (aarch64; compiled, not run)")
     cli.add_positive(p, "--steps", 8, "recorded observations (env steps) the parity check uses")
-    p.add_argument("--tolerance", type=float, default=1e-5, help="largest allowed |export - JAX| on any output")
+    p.add_argument("--tolerance", type=cli.non_negative_float, default=1e-5,
+                   help="largest allowed |export - JAX| on any output")
     cli.add_seed(p, help="seed of the recorded episode and the planner keys")
     return p
 

@@ -36,7 +36,7 @@ def add_finetune_args(p) -> None:
     """The fine-tuning flags shared by this command and the searches (``--finetune-steps`` there)."""
     p.add_argument("--finetune-batch-size", type=int, default=FinetuneConfig.batch_size,
                    help=f"observations per distillation step (default {FinetuneConfig.batch_size})")
-    p.add_argument("--finetune-lr", type=float, default=FinetuneConfig.learning_rate,
+    p.add_argument("--finetune-lr", type=cli.positive_float, default=FinetuneConfig.learning_rate,
                    help=f"Adam learning rate of the distillation (default {FinetuneConfig.learning_rate})")
     p.add_argument("--finetune-collect-every", type=int, default=FinetuneConfig.collect_every,
                    help="distillation steps between DAgger collections of the pruned controller's episodes "

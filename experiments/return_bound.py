@@ -126,7 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="results.json files of experiments.evaluate to compare with the optimum on their starts")
     p.add_argument("--grid", choices=preset_names(OptimalConfig), default="default",
                    help="dynamic-programming grid: default (720 angles × 481 velocities × 9 torques) or coarse")
-    p.add_argument("--target", type=float, default=TARGET_RETURN, help="return to compare with (default: the paper's)")
+    p.add_argument("--target", type=cli.finite_float, default=TARGET_RETURN,
+                   help="return to compare with (default: the paper's)")
     cli.add_positive(p, "--window", 10, "episodes a reported mean is taken over (default 10)")
     cli.add_positive(p, "--samples", 100_000, "Monte Carlo draws of --window starts (>= 100)", minimum=100)
     cli.add_no_progress(p)

@@ -29,9 +29,9 @@ from experiments.coefficient_search import (add_search_args, finish, matching_gr
 
 def build_parser() -> argparse.ArgumentParser:
     p = cli.parser("python -m experiments.sparsity_target", __doc__)
-    p.add_argument("--target", type=float, default=EXPERIMENT_I_TARGET,
+    p.add_argument("--target", type=cli.fraction, default=EXPERIMENT_I_TARGET,
                    help=f"target sparsity ρ as a fraction (default {EXPERIMENT_I_TARGET}, the paper's)")
-    p.add_argument("--tolerance", type=float, default=EXPERIMENT_I_TOLERANCE,
+    p.add_argument("--tolerance", type=cli.positive_float, default=EXPERIMENT_I_TOLERANCE,
                    help=f"the band is [target, target + tolerance] (default {EXPERIMENT_I_TOLERANCE}: [10 %%, 11 %%])")
     p.add_argument("--start-groups", nargs="+", default=None,
                    help="shell patterns of the groups whose uniform coefficient reaching the band's middle is CMA's "

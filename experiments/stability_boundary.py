@@ -12,9 +12,13 @@ planner).
 
 Outputs as every coefficient search (``experiments.coefficient_search``): ``results.json``, ``search/``
 (resumable), ``search_progress.png``, ``lyapunov_dense_vs_pruned.png`` and ``pruned_model/``; plus
-``uniform_sweep.png``. ``results.json`` adds ``max_stable_sparsity`` (the verified-stable searched controller's
-sparsity, else null), ``uniform_sweep`` (per sparsity: coefficient, stable fraction, violations, return) and
-``uniform_max_stable_sparsity``. Exits with status 1 when the search found no feasible controller.
+``uniform_sweep.png`` and ``boundary_curve.png``. ``results.json`` has ``max_stable_sparsity`` — the sparsity of
+the controller verified stable with the full verdict at ``--risk`` (``compact_jax.lyapunov.verdict``): the search's
+pick, or, when the pick fails, another candidate that passed selection or the largest ``α`` of the bisection from the
+dense loop toward the pick (``compact_jax.search.boundary``; never null while the dense loop passes) — the
+``boundary_curve`` along that direction, ``uniform_sweep`` (per sparsity: coefficient, stable fraction, violations,
+return; the search's short check) and ``uniform_max_stable_sparsity``. Exits with status 1 when the search found no
+feasible controller.
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ _fractions = cli.percentages("--sweep")
 
 def build_parser() -> argparse.ArgumentParser:
     p = cli.parser("python -m experiments.stability_boundary", __doc__)
-    p.add_argument("--initial-coefficient", type=float, default=None,
+    p.add_argument("--initial-coefficient", type=cli.fraction, default=None,
                    help="CMA-ES's starting coefficient on every searched group (default 0.25 with compensation, "
                         "where uniform pruning keeps the dense return up to ≈ 10 %% of TOLD; 0.02 without)")
     p.add_argument("--sweep", type=_fractions, default=_fractions(DEFAULT_SWEEP),
@@ -108,8 +112,7 @@ def run(args) -> dict:
     sweep = uniform_sweep(args, problem)
     result = experiment.result
     stable_sweep = [r["sparsity"] for r in sweep if r["all_stable"]]
-    result.update(max_stable_sparsity=result["sparsity"] if (result["found"] and result["stable"]) else None,
-                  uniform_sweep=sweep, uniform_sweep_with=result["searched_with"],
+    result.update(uniform_sweep=sweep, uniform_sweep_with=result["searched_with"],
                   uniform_max_stable_sparsity=max(stable_sweep) if stable_sweep else None)
     write_outputs(experiment, args)
     _plot_sweep(experiment.out / "uniform_sweep.png", sweep, result["max_stable_sparsity"])

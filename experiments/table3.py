@@ -66,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--searched", nargs="+", default=[],
                    help="results.json of coefficient searches whose verified controllers join the table")
     cli.add_positive(p, "--episodes", 5, "fresh episodes per level (default 5)")
-    p.add_argument("--max-coefficient", type=float, default=0.95,
+    p.add_argument("--max-coefficient", type=cli.number(float, above=0, maximum=1), default=0.95,
                    help="largest coefficient a level may need (default 0.95)")
     add_pruning_args(p)
     return p
@@ -99,6 +99,8 @@ def run(args) -> dict:
     pruned_targets = [t for t in targets if t > 0]
     if not pruned_targets:
         raise ValueError("--sparsities needs at least one level above 0 (the dense controller always runs)")
+    if args.controller != "plan" and (args.planner, args.matmul) != ("full", "float32"):
+        raise ValueError("--planner and --matmul need --controller plan")
     cli.agent_env(args)  # refuses an --integrator other than the agent's
     planner = planner_config(args.planner, agent_planner(args.checkpoint), args.matmul) \
         if args.controller == "plan" else None

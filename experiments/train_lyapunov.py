@@ -14,9 +14,11 @@
    a margin (``compact_jax.lyapunov.train``);
 3. counterexamples: ``--rounds`` times, ``--cegis-episodes`` fresh episodes are collected, the steps where V fails
    to decrease by the margin get a larger weight, and V is retrained on all the data;
-4. calibrate: on ``--calib-episodes`` other fresh task episodes (125 steps), the band (the noise floor of V on a
-   balancing pole, also measured on a pole held still across the dead zone) and the rise tolerance
-   (``compact_jax.lyapunov.metrics.calibrate_criteria``), stored with V.
+4. calibrate: on ``--calib-episodes`` other fresh verdict episodes of the dense loop (the task's 125 steps, a hold
+   and a kick: ``compact_jax.lyapunov.verdict``), the band (the noise floor of V on a balancing pole, also measured
+   on a pole held still across the dead zone) and the rise tolerance at the ``--calib-quantile`` of the episodes
+   (``compact_jax.lyapunov.calibration``), stored with V, with the full verdict's false rejections on that split.
+   ``--recalibrate`` does this step alone for the V already in ``--out``.
 
 ``--out`` becomes the V checkpoint (``metadata.json`` with the criteria, ``variables/``) and also receives
 ``results.json`` and ``lyapunov_training.png``. To ship V beside an agent, pass ``--out <checkpoint>/lyapunov``
@@ -26,22 +28,21 @@
 from __future__ import annotations
 
 import argparse
-import math
+import json
 import sys
 import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
 from compact_jax.io import atomic_savefig, atomic_write_json
-from compact_jax.lyapunov.closed_loop import encode
 from compact_jax.lyapunov.data import (DATA_CONTROLLERS, SettleCost, collect_latent_episodes, equilibrium_latents,
                                        pendulum_labels, training_starts)
-from compact_jax.lyapunov.io import LYAPUNOV_FORMAT, save_lyapunov
-from compact_jax.lyapunov.metrics import calibrate_criteria, stability_metrics, to_python
+from compact_jax.lyapunov.calibration import calibrate_verdict
+from compact_jax.lyapunov.io import LYAPUNOV_FORMAT, load_lyapunov, save_lyapunov
+from compact_jax.lyapunov.verdict import VerdictConfig
 from compact_jax.lyapunov.model import LyapunovConfig, lyapunov_value
 from compact_jax.lyapunov.train import (LyapunovData, LyapunovTrainConfig, counterexample_weights, decrease_excess,
                                         fit_lyapunov)
@@ -51,7 +52,6 @@ from experiments import cli
 # key streams: fold_in(PRNGKey(seed), stream)
 _TRAIN, _INIT, _CALIB, _CEGIS = 0, 1, 2, 10
 COLLECT_BATCH = 128  # episodes per vmapped collection call
-STILL_ANGLES = 61  # poles held still across the dead zone, for the pixel-jitter noise floor
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -68,17 +68,25 @@ def build_parser() -> argparse.ArgumentParser:
     cli.add_positive(p, "--episodes", 768, "training episodes, half random starts at rest, half perturbed "
                                            "(default 768)", minimum=2)
     cli.add_positive(p, "--length", 200, "agent steps per collected episode, more than the task's 125 (default 200)")
-    p.add_argument("--max-velocity", type=float, default=10.0,
+    p.add_argument("--max-velocity", type=cli.non_negative_float, default=10.0,
                    help="perturbed starts: largest initial speed, rad/s (default 10)")
     cli.add_positive(p, "--rounds", 1, "counterexample rounds (default 1; 0 for none)", minimum=0)
     cli.add_positive(p, "--cegis-episodes", 256, "fresh episodes per counterexample round (default 256)")
-    cli.add_positive(p, "--calib-episodes", 256,
-                     "fresh task episodes (125 steps) on which the criteria are calibrated (default 256)")
+    cli.add_positive(p, "--calib-episodes", 512,
+                     "fresh verdict episodes of the dense loop on which the criteria are calibrated (default 512: at "
+                     "the default quantile the band and the tolerance are the 2nd largest, not one outlier)")
     cli.add_positive(p, "--steps", d.steps, f"gradient updates of the first fit (default {d.steps})")
     cli.add_positive(p, "--retrain-steps", r.steps, f"gradient updates per counterexample round (default {r.steps})")
     cli.add_positive(p, "--batch-episodes", d.batch_episodes, f"episodes per update (default {d.batch_episodes})")
-    p.add_argument("--boost", type=float, default=4.0,
+    p.add_argument("--boost", type=cli.non_negative_float, default=4.0,
                    help="extra decrease weight on a counterexample step (default 4)")
+    p.add_argument("--calib-quantile", type=cli.fraction, default=0.995,
+                   help="the band and the rise tolerance are this quantile of the dense calibration episodes' noise "
+                        "floors and setbacks (default 0.995: each rejects about 0.5 %% of fresh dense episodes; 1: "
+                        "the maximum, one outlier)")
+    p.add_argument("--recalibrate", action="store_true",
+                   help="keep the V checkpoint in --out, only calibrate its criteria again (on the verdict episodes "
+                        "of compact_jax.lyapunov.verdict)")
     cli.add_no_progress(p)
     return p
 
@@ -129,8 +137,12 @@ def _plot(path: Path, log: list[dict], v_cal: np.ndarray, criteria) -> None:
 def run(args) -> dict:
     if args.boost < 0 or not args.max_velocity >= 0:
         raise ValueError(f"need --boost >= 0 and --max-velocity >= 0, got {args.boost}, {args.max_velocity}")
+    if not 0.5 <= args.calib_quantile <= 1.0:
+        raise ValueError(f"--calib-quantile must be in [0.5, 1], got {args.calib_quantile}")
     out = Path(args.out)
     _check_out(out)
+    if args.recalibrate:
+        return recalibrate(args, out)
     checkpoint = cli.checkpoint_path(args)
     env = cli.agent_env(args)
     cfg, ref = load_agent(checkpoint)
@@ -179,21 +191,9 @@ def run(args) -> dict:
                            "fresh_decrease_steps": int(np.asarray(new.decrease & (new.cost > 0)).sum()),
                            "counterexample_steps_all_data": int(failed.sum()), "final_loss": more[-1]})
         bar.set_description("calibrate")
-        k_starts, k_roll = jax.random.split(stream(_CALIB))
-        calib = _collect(ref, training_starts(k_starts, args.calib_episodes, perturbed_fraction=0.0), k_roll,
-                         length=env.episode_length, bar=bar, **kw)
+        v_hanging = float(lyapunov_value(lyap_cfg, variables, z_down))
+        criteria, calibration, v_cal = _calibrate(args, env, cfg, ref, lyap_cfg, variables, v_hanging, cost, bar)
     train_s = time.perf_counter() - t_start
-
-    v_cal = np.asarray(lyapunov_value(lyap_cfg, variables, jnp.asarray(calib["z"])))
-    dead = math.radians(cost.angle_deadzone_deg)
-    still_angles = jnp.linspace(-dead, dead, STILL_ANGLES)
-    still_obs = jax.jit(jax.vmap(lambda a: env.reset_to(a, jnp.zeros(())).obs))(still_angles)
-    v_still = np.asarray(lyapunov_value(lyap_cfg, variables, encode(cfg.model, ref, still_obs)))
-    v_hanging = float(lyapunov_value(lyap_cfg, variables, z_down))
-    criteria, calibration = calibrate_criteria(v_cal, calib["angle"], v_still, v_hanging)
-    m_cal = stability_metrics(v_cal, calib["angle"], calib["reward"], criteria=criteria)
-    calibration.update({"seed": args.seed, "key_stream": _CALIB, "still_pole_angles_deg": cost.angle_deadzone_deg,
-                        "calibration_split": to_python(m_cal["aggregate"])})
     result = {
         "checkpoint": cli.display_path(checkpoint),
         "controller": args.controller,
@@ -218,18 +218,62 @@ def run(args) -> dict:
     save_lyapunov(out, lyap_cfg, variables, ref, criteria, info=info)
     atomic_write_json(out / "results.json", result)
     _plot(out / "lyapunov_training.png", log, v_cal, criteria)
-
-    c = result["calibration"]["calibration_split"]
-    print(f"criteria: band {criteria.band:.3f} (noise floor), rise_tol {criteria.rise_tol:.3f}, hold {criteria.hold}; "
-          f"V(hanging) {v_hanging:.1f}, V(z*) {result['v_equilibrium']}")
     print(f"{'round':<6} {'fresh counterexample steps':>27}")
     for r in rounds:
         print(f"{r['round']:<6} {r['fresh_counterexample_steps']:>13} of {r['fresh_decrease_steps']}")
-    print(f"calibration split ({args.calib_episodes} episodes): certified {c['stable_fraction']:.3f}, "
-          f"settled by angle {c['angle_settled_fraction']:.3f}; {train_s:.0f} s; wrote V and results to {out}")
-    print("check the verdict on fresh seeds: python -m experiments.lyapunov_validate --lyapunov", out, "--out DIR "
-          "--seed S --controller policy plan drop:60 flip:40 uniform:0.06")
+    _print_calibration(result, args, out, train_s)
     return result
+
+
+def _calibrate(args, env, cfg, ref, lyap_cfg, variables, v_hanging, cost, bar):
+    """The criteria at ``--calib-quantile`` on ``--calib-episodes`` verdict episodes of the dense loop (key stream
+    ``_CALIB``), what was measured, and V of those episodes."""
+    keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(args.seed), _CALIB), args.calib_episodes)
+    criteria, calibration, traces = calibrate_verdict(
+        ref, variables, keys, v_hanging, env=env, cfg=cfg, lyap_cfg=lyap_cfg, controller=args.controller,
+        verdict=VerdictConfig.default(), quantile=args.calib_quantile, deadzone_deg=cost.angle_deadzone_deg,
+        progress=bar.update)
+    calibration.update({"seed": args.seed, "key_stream": _CALIB})
+    return criteria, calibration, traces["v"]
+
+
+def recalibrate(args, out: Path) -> dict:
+    """``--recalibrate``: the V in ``--out`` keeps its weights; its criteria are calibrated again."""
+    checkpoint = cli.checkpoint_path(args)
+    env = cli.agent_env(args)
+    cfg, ref = load_agent(checkpoint)
+    lyap_cfg, variables, metadata = load_lyapunov(out, ref_params=ref)
+    previous = metadata.get("info", {})
+    cost = SettleCost(**previous["cost"]) if isinstance(previous.get("cost"), dict) else SettleCost()
+    _, z_down = equilibrium_latents(env, ref, cfg.model)
+    v_hanging = float(lyapunov_value(lyap_cfg, variables, z_down))
+    t_start = time.perf_counter()
+    with tqdm(total=args.calib_episodes, desc="calibrate", unit="episode", disable=args.no_progress) as bar:
+        criteria, calibration, _ = _calibrate(args, env, cfg, ref, lyap_cfg, variables, v_hanging, cost, bar)
+    results_path = out / "results.json"
+    result = json.loads(results_path.read_text()) if results_path.is_file() else {}
+    result.update({"checkpoint": cli.display_path(checkpoint), "criteria": criteria.to_dict(),
+                   "calibration": calibration, "v_hanging": v_hanging,
+                   "recalibrated_s": round(time.perf_counter() - t_start, 1)})
+    info = {**previous, "calibration": calibration, "checkpoint": cli.display_path(checkpoint)}
+    save_lyapunov(out, lyap_cfg, variables, ref, criteria, info=info)
+    atomic_write_json(results_path, result)
+    _print_calibration(result, args, out, result["recalibrated_s"])
+    return result
+
+
+def _print_calibration(result: dict, args, out: Path, wall_s: float) -> None:
+    criteria, c = result["criteria"], result["calibration"]
+    full = c["full_verdict"]
+    print(f"criteria (quantile {c['quantile']}): band {criteria['band']:.3f} (noise floor), rise_tol "
+          f"{criteria['rise_tol']:.3f}, hold {criteria['hold']}; V(hanging) {result['v_hanging']:.1f}")
+    lo, hi = full["certified"]["interval"]
+    print(f"calibration split ({args.calib_episodes} verdict episodes): certified {full['certified']['k']}/"
+          f"{full['certified']['n']} [{lo:.3f}, {hi:.3f}], settled {full['settled']['k']}, false rejections "
+          f"{full['false_rejections']}, false certificates {full['false_certificates']}; local radius median "
+          f"{full['local_radius_quantiles']['50']}; {wall_s:.0f} s; wrote V and results to {out}")
+    print("check the verdict on fresh seeds: python -m experiments.lyapunov_validate --lyapunov", out, "--out DIR "
+          "--seed S --controller policy plan unstable:1.01 oscillate:12 spin hang late:40 drop:60 flip:40")
 
 
 main = cli.command(build_parser, run)

@@ -65,17 +65,18 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--resume", action="store_true",
                     help="continue from the latest checkpoint in --out (same --seed; learning settings must match)")
     ap.add_argument("--steps", type=int, help="total agent steps to train (125 per episode)")
-    ap.add_argument("--time-budget", type=float, default=None,
+    ap.add_argument("--time-budget", type=cli.positive_float, default=None,
                     help="seconds: stop (checkpointed) before a round that would end later; continue with --resume")
     ap.add_argument("--num-envs", type=int, help="environments collected in parallel per round")
-    ap.add_argument("--updates-per-step", type=float, help="gradient updates per collected agent step (TD-MPC: 1)")
+    ap.add_argument("--updates-per-step", type=cli.positive_float,
+                    help="gradient updates per collected agent step (TD-MPC: 1)")
     ap.add_argument("--batch-size", type=int, help="replay batch size (TD-MPC pixels: 256)")
-    ap.add_argument("--lr", type=float, help="Adam learning rate (TD-MPC pixels: 3e-4)")
+    ap.add_argument("--lr", type=cli.positive_float, help="Adam learning rate (TD-MPC pixels: 3e-4)")
     ap.add_argument("--lr-decay-start", type=int,
                     help="agent step from which the learning rate decays linearly to --lr-final (default: constant "
                          "lr, as TD-MPC)")
     ap.add_argument("--lr-decay-steps", type=int, help="agent steps the decay lasts (default 10000)")
-    ap.add_argument("--lr-final", type=float, help="learning rate at the end of the decay (default 3e-5)")
+    ap.add_argument("--lr-final", type=cli.positive_float, help="learning rate at the end of the decay (default 3e-5)")
     ap.add_argument("--seed-steps", type=int, help="agent steps of random actions before learning (TD-MPC: 5000)")
     ap.add_argument("--buffer-capacity", type=int, help="replay capacity in agent steps")
     ap.add_argument("--collect-planner", choices=("full", "light"), default=None,

@@ -7,16 +7,29 @@ import json
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from compact_jax.tdmpc.checkpoint import default_checkpoint_path
 
-EXPERIMENTS = ["component_sensitivity", "evaluate", "export", "finetune", "lyapunov_report", "pruning_groups",
-               "return_bound", "sparsity_target", "stability_boundary", "table3", "train_lyapunov", "train_tdmpc"]
-BENCHMARKS = ["agent_speed", "compensation_speed", "env_throughput", "latency", "lyapunov_speed", "plan_breakdown",
-              "search_throughput", "torch_reference", "update_speed"]
-COMMANDS = [f"experiments.{name}" for name in EXPERIMENTS] + [f"benchmarks.{name}" for name in BENCHMARKS]
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _commands() -> list[str]:
+    """Every command: the modules of experiments/ and benchmarks/ that define ``build_parser`` and ``main`` (not
+    cli.py, not the private helpers), so a new command is in every test below without being listed."""
+    found = []
+    for package in ("experiments", "benchmarks"):
+        for path in sorted((ROOT / package).glob("*.py")):
+            text = path.read_text()
+            if (not path.name.startswith("_") and path.stem != "cli" and re.search(r"^def build_parser\b", text, re.M)
+                    and re.search(r"^(def main\b|main = )", text, re.M)):
+                found.append(f"{package}.{path.stem}")
+    return found
+
+
+COMMANDS = _commands()
 WITH_CHECKPOINT = ["experiments.component_sensitivity", "experiments.evaluate", "experiments.lyapunov_report",
                    "experiments.pruning_groups", "experiments.sparsity_target", "experiments.stability_boundary",
                    "experiments.table3", "experiments.train_lyapunov", "benchmarks.latency",
@@ -56,11 +69,11 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("command, argv, message", [
-    # an agent runs in the env it was trained on (the shipped one: RK4)
-    ("experiments.evaluate", ["--controller", "policy", "--integrator", "euler"], "trained with the rk4"),
-    ("experiments.lyapunov_report", ["--integrator", "euler"], "trained with the rk4"),
-    ("experiments.stability_boundary", ["--integrator", "euler"], "trained with the rk4"),
-    ("experiments.train_lyapunov", ["--integrator", "euler"], "trained with the rk4"),
+    # an agent runs in the env it was trained on (the shipped one: Euler)
+    ("experiments.evaluate", ["--controller", "policy", "--integrator", "rk4"], "trained with the euler"),
+    ("experiments.lyapunov_report", ["--integrator", "rk4"], "trained with the euler"),
+    ("experiments.stability_boundary", ["--integrator", "rk4"], "trained with the euler"),
+    ("experiments.train_lyapunov", ["--integrator", "rk4"], "trained with the euler"),
     ("experiments.lyapunov_report", ["--lyapunov", "CORRUPT"], "corrupt"),
     ("experiments.stability_boundary", ["--lyapunov", "CORRUPT"], "corrupt"),
     ("experiments.stability_boundary", ["--resume"], "no search checkpoint"),  # before the 72 s sweep
@@ -77,9 +90,9 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("experiments.stability_boundary", ["--compensation", "median"], "invalid choice: 'median'"),
     ("experiments.stability_boundary", ["--finetune-steps", "-1"], "--finetune-steps: must be >= 0"),
     ("experiments.stability_boundary", ["--rounds", "2"], "--rounds > 1 .* --finetune-steps"),
-    ("experiments.stability_boundary", ["--ridge", "-1"], "--ridge must be >= 0"),
-    ("experiments.sparsity_target", ["--finetune-steps", "10", "--finetune-lr", "0"], "learning_rate must be > 0"),
-    ("experiments.sparsity_target", ["--target", "nan"], "band"),
+    ("experiments.stability_boundary", ["--ridge", "-1"], "--ridge: must be >= 0"),
+    ("experiments.sparsity_target", ["--finetune-steps", "10", "--finetune-lr", "0"], "--finetune-lr: must be > 0"),
+    ("experiments.sparsity_target", ["--target", "0.95", "--tolerance", "0.1"], "band"),
     ("experiments.finetune", [], "--model is required"),
     ("experiments.finetune", ["--model", "MISSING"], "no pruned agent there"),
     ("experiments.finetune", ["--model", "SHIPPED"], "without a pruning plan"),
@@ -87,7 +100,7 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("experiments.component_sensitivity", ["--coefficients", "0.5,1.5"], "--coefficients"),
     ("experiments.component_sensitivity", ["--compensations", "none,median"], "--compensations"),
     ("experiments.component_sensitivity", ["--importance", "magic"], "invalid choice: 'magic'"),
-    ("experiments.stability_boundary", ["--time-budget", "0"], "--time-budget must be > 0"),
+    ("experiments.stability_boundary", ["--time-budget", "0"], "--time-budget: must be > 0"),
     ("experiments.sparsity_target", ["--preset", "tiny", "--blocks", "8"], "--blocks 8 exceeds the population 4"),
     ("experiments.table3", ["--groups", "nothing*"], "match none of the searched groups"),
     ("experiments.table3", ["--sparsities", "150"], r"--sparsities percentages must be in \[0, 100\)"),
@@ -123,6 +136,39 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("benchmarks.update_speed", ["--updates", "0"], "--updates: must be >= 1"),
     ("experiments.evaluate", ["--backend", "dm_control", "--gif"], "--gif is not supported"),
     ("benchmarks.compensation_speed", ["--finetune-steps", "1"], "--finetune-steps: must be >= 2"),
+    # nan and inf are refused by every float flag (cli.number and its named types), not run with
+    ("experiments.sparsity_target", ["--target", "nan"], "--target: must be a finite number, got nan"),
+    ("experiments.sparsity_target", ["--target", "1.5"], r"--target: must be in \[0, 1\]"),
+    ("experiments.sparsity_target", ["--tolerance", "inf"], "--tolerance: must be a finite number"),
+    ("experiments.sparsity_target", ["--finetune-lr", "nan"], "--finetune-lr: must be a finite number"),
+    ("experiments.export", ["--tolerance", "nan"], "--tolerance: must be a finite number"),
+    ("experiments.export", ["--tolerance", "-1"], "--tolerance: must be >= 0"),
+    ("experiments.finetune", ["--finetune-lr", "inf"], "--finetune-lr: must be a finite number"),
+    ("experiments.train_tdmpc", ["--lr", "nan"], "--lr: must be a finite number"),
+    ("experiments.train_tdmpc", ["--lr", "0"], "--lr: must be > 0"),
+    ("experiments.train_tdmpc", ["--lr-final", "nan"], "--lr-final: must be a finite number"),
+    ("experiments.train_tdmpc", ["--updates-per-step", "inf"], "--updates-per-step: must be a finite number"),
+    ("experiments.train_tdmpc", ["--time-budget", "nan"], "--time-budget: must be a finite number"),
+    ("experiments.stability_boundary", ["--ridge", "nan"], "--ridge: must be a finite number"),
+    ("experiments.component_sensitivity", ["--ridge", "inf"], "--ridge: must be a finite number"),
+    ("experiments.table3", ["--ridge", "nan"], "--ridge: must be a finite number"),
+    ("experiments.stability_boundary", ["--latency-budget-ms", "inf", "--latency-model", "MISSING"],
+     "--latency-budget-ms: must be a finite number"),
+    ("experiments.stability_boundary", ["--std-init", "0"], "--std-init: must be > 0"),
+    ("experiments.stability_boundary", ["--initial-coefficient", "nan"], "--initial-coefficient: must be a finite"),
+    ("experiments.stability_boundary", ["--max-coefficient", "0"], r"--max-coefficient: must be in \(0, 1\]"),
+    ("experiments.table3", ["--max-coefficient", "inf"], "--max-coefficient: must be a finite number"),
+    ("experiments.train_lyapunov", ["--boost", "nan"], "--boost: must be a finite number"),
+    ("experiments.train_lyapunov", ["--max-velocity", "inf"], "--max-velocity: must be a finite number"),
+    ("experiments.return_bound", ["--target", "nan"], "--target: must be a finite number"),
+    ("benchmarks.latency", ["--sparsities", "20", "inf"], "--sparsities: must be a finite number"),
+    # flags that only mean something with another one
+    ("benchmarks.search_throughput", ["--planner", "light"], "--planner.* apply to --controller plan"),
+    ("benchmarks.search_throughput", ["--blocks", "8", "--population", "4"], "--blocks 8 exceeds the population 4"),
+    ("benchmarks.search_throughput", ["--blocks", "1", "8", "--population", "8", "4"],
+     "--blocks 8 exceeds the population 4"),
+    ("experiments.table3", ["--controller", "policy", "--planner", "light"], "need --controller plan"),
+    ("experiments.table3", ["--controller", "policy", "--matmul", "bfloat16"], "need --controller plan"),
 ])
 def test_bad_input(command, argv, message, tmp_path, capsys):
     corrupt = tmp_path / "corrupt"
@@ -134,6 +180,66 @@ def test_bad_input(command, argv, message, tmp_path, capsys):
     out = tmp_path / "out"
     _refused(capsys, command, ["--out", str(out), *argv], message)
     assert not out.exists(), "nothing is written for bad input"
+
+
+def test_commands_are_found():
+    """The glob behind COMMANDS finds the commands (a broken one would make the tests above vacuous)."""
+    assert len(COMMANDS) >= 20 and {"experiments.evaluate", "experiments.train_tdmpc", "benchmarks.latency",
+                                    "benchmarks.search_throughput"} <= set(COMMANDS), COMMANDS
+    assert not any(c.endswith((".cli", ".coefficient_search", ".plots", ".timing")) for c in COMMANDS), COMMANDS
+
+
+def test_seeds_outside_what_a_prng_key_takes_are_refused(tmp_path, capsys):
+    """--seed (cli.add_seed) is in [0, 2**32 - 1]: jax.random.PRNGKey keeps 32 bits (2**32 gives seed 0's key)
+    and raises OverflowError from 2**63."""
+    out = tmp_path / "out"
+    seeded = [c for c in COMMANDS if "--seed" in importlib.import_module(c).build_parser()._option_string_actions]
+    assert len(seeded) >= 15, seeded
+    for command in seeded:
+        for seed in (2**70, 2**32, -1):
+            _refused(capsys, command, ["--out", str(out), "--seed", str(seed)], r"--seed: must be in \[0, 4294967295\]")
+        _refused(capsys, command, ["--out", str(out), "--seed", "1.5"], "--seed: takes an integer")
+        parser = importlib.import_module(command).build_parser()
+        assert parser.parse_args(["--out", str(out), "--seed", str(2**32 - 1)]).seed == 2**32 - 1, command
+    assert not out.exists()
+
+
+_HELP_AND_UNKNOWN_FLAG = """
+import contextlib, importlib, io, json, sys, traceback
+out, commands, report = sys.argv[1], sys.argv[2:], {}
+modules = {c: importlib.import_module(c) for c in commands}  # imports (and their notes on stderr) first
+for command, module in modules.items():
+    for case, argv in (("help", ["--help"]), ("unknown", ["--out", out, "--no-such-flag"])):
+        stdout, stderr, code = io.StringIO(), io.StringIO(), None
+        try:
+            with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+                module.main(argv)
+        except SystemExit as e:
+            code = e.code
+        except BaseException:
+            stderr.write(traceback.format_exc())
+            code = "raised"
+        report[f"{command} {case}"] = {"code": code, "stdout": stdout.getvalue(), "stderr": stderr.getvalue()}
+print(json.dumps(report))
+"""
+
+
+def test_every_command_answers_help_and_refuses_an_unknown_flag(tmp_path):
+    """``--help``: usage on stdout, exit 0; a flag that does not exist: one ``error:`` line, exit 2, nothing
+    written. One process for all the commands (each import of jax costs seconds)."""
+    out = tmp_path / "out"
+    run = subprocess.run([sys.executable, "-c", _HELP_AND_UNKNOWN_FLAG, str(out), *COMMANDS], capture_output=True,
+                         text=True, timeout=600, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-3000:]
+    report = json.loads(run.stdout.splitlines()[-1])
+    for command in COMMANDS:
+        help_, unknown = report[f"{command} help"], report[f"{command} unknown"]
+        assert help_["code"] == 0 and help_["stdout"].startswith("usage: ") and "--out" in help_["stdout"], (
+            command, help_)
+        assert "Traceback" not in help_["stderr"] and "Traceback" not in unknown["stderr"], (command, report)
+        assert unknown["code"] == 2 and unknown["stderr"].splitlines() == [
+            "error: unrecognized arguments: --no-such-flag"], (command, unknown)
+    assert not out.exists()
 
 
 def test_train_lyapunov_refuses_a_busy_out_folder(tmp_path, capsys):

@@ -4,10 +4,15 @@ episodes of several controllers, then the Fig. 2 report."""
 import json
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
-from compact_jax.lyapunov.io import load_criteria, load_lyapunov, lyapunov_path
-from compact_jax.tdmpc.checkpoint import save_agent
+from compact_jax.lyapunov.io import load_criteria, load_lyapunov, lyapunov_path, save_lyapunov
+from compact_jax.lyapunov.metrics import StabilityCriteria
+from compact_jax.lyapunov.model import LyapunovConfig, init_lyapunov
+from compact_jax.lyapunov.verdict import VerdictConfig
+from compact_jax.tdmpc.checkpoint import load_agent, save_agent
 from compact_jax.tdmpc.config import TDMPCConfig
 from compact_jax.tdmpc.model import init_params
 from experiments import lyapunov_report, lyapunov_validate, train_lyapunov
@@ -45,26 +50,60 @@ def test_train_stores_v_with_its_calibrated_criteria(trained):
     assert criteria.to_dict() == result["criteria"] and criteria.v_scale == pytest.approx(result["v_hanging"])
 
 
+@pytest.fixture(scope="module")
+def made(tmp_path_factory):
+    """A tiny agent with an untrained V saved beside it (criteria as stored by train_lyapunov): validate and report
+    need a V, not a trained one."""
+    path = save_agent(tmp_path_factory.mktemp("made") / "agent", CFG, init_params(CFG.model, jax.random.key(0)),
+                      integrator="euler")
+    _, params = load_agent(path)
+    lyap = LyapunovConfig.for_latent(CFG.model.latent_dim, hidden=(16,), features=8)
+    variables = init_lyapunov(lyap, jax.random.key(1), jnp.zeros(CFG.model.latent_dim), out_scale=3.0)
+    save_lyapunov(lyapunov_path(path), lyap, variables, params,
+                  StabilityCriteria(band=0.3, final=0.2, rise_tol=4.0, hold=20, v_scale=45.0))
+    return path
+
+
 @pytest.mark.slow
-def test_validate_then_report(trained, tmp_path, capsys):
-    path, _, _ = trained
+def test_validate_then_report(made, tmp_path, capsys):
+    path = made
     out = tmp_path / "validate"
-    # plan mode's closed loop is covered by test_lyapunov_closed_loop; here the policy-mode population
+    # plan mode's closed loop is covered by test_lyapunov_closed_loop; here the policy-mode population and the
+    # scripted references, on the tiny verdict episodes
+    controllers = ["policy", "drop:3", "uniform:0.05", "late:3", "nonfinite", "unstable:1.05", "hang"]
     result = lyapunov_validate.main(["--checkpoint", str(path), "--out", str(out), "--episodes", "2",
-                                     "--seed", "5", "--no-progress", "--controller", "policy", "drop:3",
-                                     "uniform:0.05"])
+                                     "--seed", "5", "--no-progress", "--verdict", "tiny", "--controller",
+                                     *controllers])
     saved = json.loads((out / "results.json").read_text())
     assert saved["criteria"] == result["criteria"] and (out / "v_traces.png").stat().st_size > 0
+    assert saved["verdict"] == VerdictConfig.tiny().to_dict()
     names = [c["name"] for c in saved["controllers"]]
-    assert names == ["policy", "drop:3", "uniform:0.05"]
+    assert names == controllers
     for c in saved["controllers"]:
-        for key in ("episodes", "settled_fraction", "certified_fraction", "false_certified", "false_rejected",
-                    "spearman_v_vs_steps_to_settle", "local_certificate"):
+        for key in ("episodes", "settled", "certified", "false_certificates", "false_rejections",
+                    "contraction_median", "local_radius_median", "return_mean", "spearman_v_vs_steps_to_settle",
+                    "must_fail", "per_episode"):
             assert key in c
-        assert c["false_certified"] + c["false_rejected"] <= c["episodes"]
-    assert saved["controllers"][2]["sparsity"] >= 0.05
-    assert saved["accepting_set"]["states"] == 3 * 2 * 126
-    assert "accepting set" in capsys.readouterr().out
+        assert "local_certificate" not in c
+        for part in ("settled", "certified"):
+            r = c[part]
+            assert r["n"] == c["episodes"] == 2 and 0 <= r["k"] <= 2 and 0.0 <= r["rate"] <= 1.0
+            lo, hi = r["interval"]
+            assert 0.0 <= lo <= r["rate"] <= hi <= 1.0
+        assert c["false_certificates"] + c["false_rejections"] <= c["episodes"]
+        assert c["must_fail"] == (c["kind"] in ("drop", "nonfinite", "unstable", "hang"))
+    rows = {c["name"]: c for c in saved["controllers"]}
+    assert rows["nonfinite"]["certified"]["k"] == 0 and rows["nonfinite"]["failed_parts"]["finite"] == 2
+    assert rows["hang"]["settled"]["k"] == 0 and rows["hang"]["certified"]["k"] == 0
+    assert 0.0 <= rows["policy"]["certified_rate"] <= 1.0 and len(rows["policy"]["certified_interval"]) == 2
+    assert rows["policy"]["false_rejection_rate"] is None or 0.0 <= rows["policy"]["false_rejection_rate"] <= 1.0
+    assert "certified_rate" not in rows["drop:3"]
+    assert saved["must_fail_certified"] == sum(rows[n]["certified"]["k"] for n in
+                                               ("drop:3", "nonfinite", "unstable:1.05", "hang"))
+    assert rows["uniform:0.05"]["sparsity"] >= 0.05
+    assert saved["accepting_set"]["states"] == len(controllers) * 2 * (VerdictConfig.tiny().length(125) + 1)
+    printed = capsys.readouterr().out
+    assert "accepting set" in printed and "must-fail rows" in printed and "! hang" in printed
 
     report = tmp_path / "report"
     with pytest.raises(SystemExit) as exit_info:  # a random tiny agent is not stable: the expectation fails
@@ -75,7 +114,7 @@ def test_validate_then_report(trained, tmp_path, capsys):
     assert (report / "lyapunov_trained_vs_untrained.png").stat().st_size > 0
 
 
-def test_clear_errors(agent, tmp_path):
+def test_clear_errors(agent, tmp_path, capsys):
     path, _ = agent
     with pytest.raises(SystemExit, match="required: --out"):  # never a default that writes into the package
         train_lyapunov.main(["--checkpoint", str(path)])
@@ -96,6 +135,15 @@ def test_clear_errors(agent, tmp_path):
                                 "--out", str(tmp_path / "val")])
     with pytest.raises(SystemExit, match="unknown controller 'wobble:3'"):
         lyapunov_validate.main(["--out", str(tmp_path / "val"), "--controller", "wobble:3"])
+    capsys.readouterr()
+    for bad, why in (("unstable", "needs a growth RHO"), ("unstable:x", "takes a growth RHO"),
+                     ("spin:3", "takes no value"), ("late:-1", "must be >= 0"), ("oscillate:nan", "finite"),
+                     ("hang:", "takes no value"), ("unstable:0", "rho must be > 0"), ("drop:1.5", "integer step")):
+        with pytest.raises(SystemExit) as exit_info:
+            lyapunov_validate.main(["--out", str(tmp_path / "val"), "--controller", bad])
+        assert exit_info.value.code == 2, bad
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: ") and why in err[0] and repr(bad) in err[0], (bad, err)
     with pytest.raises(SystemExit, match="twice"):
         lyapunov_validate.main(["--checkpoint", str(path), "--out", str(tmp_path / "val"), "--controller", "drop:3",
                                 "drop:3"])
@@ -111,3 +159,22 @@ def test_shipped_v_certifies_the_shipped_agent_and_not_an_untrained_one(tmp_path
     results = json.loads((out / "results.json").read_text())
     assert results["trained"]["all_stable"] and results["trained"]["violations"] == 0
     assert not results["untrained"]["all_stable"]
+
+
+@pytest.mark.slow
+def test_recalibrate_keeps_v_and_states_its_false_rejections(trained):
+    """``--recalibrate`` redoes only the calibration, on verdict episodes, at the stated quantile."""
+    path, params, _ = trained
+    out = lyapunov_path(path)
+    _, weights_before, _ = load_lyapunov(out, ref_params=params)
+    again = train_lyapunov.main(["--checkpoint", str(path), "--out", str(out), "--controller", "scripted",
+                                 "--recalibrate", "--calib-episodes", "3", "--calib-quantile", "1.0",
+                                 "--no-progress"])
+    _, weights_after, metadata = load_lyapunov(out, ref_params=params)
+    for a, b in zip(jax.tree.leaves(weights_before), jax.tree.leaves(weights_after)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    calibration = again["calibration"]
+    assert calibration["quantile"] == 1.0 and calibration["full_verdict"]["certified"]["n"] == 3
+    assert load_criteria(metadata).to_dict() == again["criteria"]
+    with pytest.raises(SystemExit):
+        train_lyapunov.main(["--checkpoint", str(path), "--out", str(out), "--recalibrate", "--calib-quantile", "0.2"])

@@ -193,8 +193,25 @@ def test_calibration_takes_the_noise_floor_and_the_largest_rise_of_the_dense_spl
     v[0, -5] = 0.4  # the loop's own noise floor above the still pole's
     assert calibrate_criteria(v, angle, np.array([0.05, 0.25]), 42.0)[0].band == pytest.approx(0.4)
     v[0, -5] = 0.1
-    assert info["settled_episodes"] == n and info["conformal_level"] == pytest.approx(1 - 1 / (n + 1))
+    assert info["settled_episodes"] == n and info["quantile"] == 1.0 and info["false_rejection_bound"] == 1 / (n + 1)
     assert bool(np.all(np.asarray(episode_metrics(v.astype(np.float32), criteria)["stable"])))
+
+
+def test_calibration_at_a_quantile_ignores_one_outlier_and_states_its_false_rejections():
+    rng = np.random.default_rng(3)
+    n = 199
+    v = np.stack([_approach(v0=rng.uniform(5, 40), steps=rng.integers(10, 40)) for _ in range(n)])
+    t = np.arange(T + 1)
+    angle = np.where(t[None] < np.argmax(v <= 0.0, axis=1)[:, None], 1.0, 0.02).astype(np.float32)
+    v = v + np.where(v > 0, 0.0, rng.uniform(0, 0.2, v.shape))
+    v[7, 5] = v[7, 4] + 6.0  # one outlier setback: the maximum would let every such setback pass
+    at_max = calibrate_criteria(v, angle, np.array([0.05]), 42.0)[0]
+    criteria, info = calibrate_criteria(v, angle, np.array([0.05]), 42.0, quantile=0.99)
+    assert at_max.rise_tol == pytest.approx(6.0, abs=1e-4) and criteria.rise_tol < 1.0
+    assert info["rise_false_rejections"] == 1 and info["false_rejection_bound"] == pytest.approx(2 / 200)
+    assert not bool(np.asarray(episode_metrics(v[7].astype(np.float32), criteria)["stable"]))
+    with pytest.raises(ValueError, match="quantile"):
+        calibrate_criteria(v, angle, np.array([0.05]), 42.0, quantile=1.5)
 
 
 def test_criteria_are_validated_and_round_trip():

@@ -162,7 +162,8 @@ def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys):
     multiples of 8 before selection), and the saved pruned agent evaluated by experiments.evaluate."""
     out = tmp_path / "boundary"
     argv = ["--out", str(out), "--preset", "tiny", "--select-episodes", "2", "--verify-episodes", "2", "--sweep",
-            "0,2", "--round-kept", "8", "--calibration-episodes", "2", "--no-progress"]
+            "0,2", "--round-kept", "8", "--calibration-episodes", "2", "--verdict", "tiny", "--risk", "0.9",
+            "--curve-episodes", "2", "--no-progress"]
     chunk = stability_boundary.main([*argv, "--time-budget", "1e-9"])
     assert chunk["complete"] is False and chunk["generations_done"] == 1 and chunk["generations"] == 2
     assert sorted(p.name for p in out.iterdir()) == ["search"]  # only the checkpoint
@@ -174,6 +175,16 @@ def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys):
     assert written["search"]["generations_done"] == 2 and written["search"]["blocks"] == 1
     assert written["stable_in_search"] and 0 < written["sparsity"] < 0.2
     assert written["verification"]["dense"]["stable_fraction"] >= 0.5
+    v = written["verification"]  # the verdict's fields: counts, Clopper-Pearson interval, margins
+    assert v["episodes"] == 2 and written["risk"] == 0.9 and len(v["certified_interval"]) == 2
+    assert 0 <= v["certified_interval"][0] <= v["certified_interval"][1] <= 1
+    assert set(v["margin"]) == {"dense", "pruned"} and v["margin"]["dense"]["kick"] >= 0
+    curve = written["boundary_curve"]
+    assert len(curve) >= 6 and curve[0]["alpha"] == 0.0 and curve[0]["kind"] == "dense"
+    assert {"alpha", "sparsity", "certified_rate", "certified_interval", "settled_rate", "return_mean",
+            "margin"} <= set(curve[1])
+    assert written["max_stable_sparsity"] is not None  # the dense loop passes, so never null
+    assert (out / "boundary_curve.png").stat().st_size > 0
     assert [r["target"] for r in written["uniform_sweep"]] == [0.0, 0.02]
     assert not written["checkpoint"].startswith("/")  # the shipped agent, relative to the working directory
     for name in ("search_progress.png", "lyapunov_dense_vs_pruned.png", "uniform_sweep.png"):
@@ -181,8 +192,9 @@ def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys):
     assert "found (feasible in the search and stable on the selection episodes): yes" in capsys.readouterr().out
 
     searched = written["round_kept"]["search_coefficients"]  # the picked candidate as the search found it
+    probe = written["backed_off"] and not any(f["stable"] for f in written["fallbacks"])  # alpha * pick, alpha < 1
     for name, c in written["coefficients"].items():
-        assert c <= searched[name] if name.startswith("encoder/Conv_") else c == searched[name]
+        assert c <= searched[name] + 1e-6 if name.startswith("encoder/Conv_") or probe else c == searched[name]
     assert written["sparsity"] <= written["round_kept"]["search_sparsity"]
     convs = {k: w for k, w in written["module_widths"].items() if k.startswith("encoder/Conv_")}
     assert len(convs) == 4 and all(w % 8 == 0 for w in convs.values()), convs
@@ -191,7 +203,7 @@ def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys):
     assert count_params(small) == written["total_params"] - written["removed_params"]
     # what is saved is the compensated controller (default: obs importance, lstsq refit), compacted
     assert written["pruning"]["compensation"] == "lstsq" and written["finetune"] == {
-        "steps": 0, "before": written["verification"], "after": None}
+        "steps": 0, "before": {**written["verification"], "margin": None}, "after": None} or written["backed_off"]
     problem = load_problem(controller="policy", importance="obs", compensation="lstsq", calibration_episodes=2)
     c = np.asarray(plan.coefficients, np.float32)
     expected, _ = compact(problem.groups, problem.compensated(c), c)
@@ -215,5 +227,5 @@ def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys):
     assert dict(cfg.model.module_widths()) == written["module_widths"]
     evaluation = evaluate.main(["--controller", "policy", "--checkpoint", str(out / "pruned_model"),
                                 "--episodes", "1", "--batch", "1", "--out", str(tmp_path / "eval"), "--no-progress"])
-    assert evaluation["integrator"] == "rk4"  # the env of the agent it was cut from
+    assert evaluation["integrator"] == "euler"  # the env of the agent it was cut from
     assert evaluation["total_params"] == count_params(small) and 0 <= evaluation["return_mean"] <= 1000

@@ -61,15 +61,18 @@ NEVER = 2**30  # a step no episode reaches: the perturbation never starts
 class ActionPerturbation:
     """What happens to the controller's action ``a`` at agent step ``t`` (0-based) before the env clips it:
     negated from ``flip_from`` on, plus Gaussian noise of std ``noise_std`` (clipped to [-1, 1]), and replaced by
-    zero torque from ``drop_from`` on. ``none()`` changes nothing; leaves may carry a leading population axis."""
+    zero torque from ``drop_from`` on and before ``zero_until`` (a late start). ``none()`` changes nothing; leaves
+    may carry a leading population axis."""
 
     noise_std: jax.Array
     drop_from: jax.Array
     flip_from: jax.Array
+    zero_until: jax.Array
 
     @classmethod
     def none(cls) -> "ActionPerturbation":
-        return cls(jnp.zeros((), jnp.float32), jnp.asarray(NEVER, jnp.int32), jnp.asarray(NEVER, jnp.int32))
+        return cls(jnp.zeros((), jnp.float32), jnp.asarray(NEVER, jnp.int32), jnp.asarray(NEVER, jnp.int32),
+                   jnp.zeros((), jnp.int32))
 
     @classmethod
     def noise(cls, std: float) -> "ActionPerturbation":
@@ -83,11 +86,15 @@ class ActionPerturbation:
     def flip(cls, step: int) -> "ActionPerturbation":
         return cls.none().replace(flip_from=jnp.asarray(step, jnp.int32))
 
+    @classmethod
+    def late(cls, step: int) -> "ActionPerturbation":
+        return cls.none().replace(zero_until=jnp.asarray(step, jnp.int32))
+
     def __call__(self, action: jax.Array, step: jax.Array, key: jax.Array) -> jax.Array:
         action = jnp.where(step >= self.flip_from, -action, action)
         noisy = jnp.clip(action + self.noise_std * jax.random.normal(key, action.shape), -1.0, 1.0)
         action = jnp.where(self.noise_std > 0, noisy, action)
-        return jnp.where(step >= self.drop_from, jnp.zeros_like(action), action)
+        return jnp.where((step >= self.drop_from) | (step < self.zero_until), jnp.zeros_like(action), action)
 
 
 def encode(model_cfg: ModelConfig, params, obs: jax.Array) -> jax.Array:
@@ -246,3 +253,86 @@ def population_closed_loop_v(
                   policy_fn=policy_fn)
     return jax.vmap(run, in_axes=(None, 0, None, None, 0))(ref_params, population_params, v_variables, keys,
                                                           perturbation)
+
+
+# -- verdict episodes: task + hold + a kick (``compact_jax.lyapunov.verdict``) ------------------------------------
+@struct.dataclass
+class VerdictTrace:
+    """Traces of verdict (or margin) episodes: ``v``, ``angle``, ``velocity`` at steps 0 … L, ``(..., K, L+1)``;
+    ``reward`` and ``invalid`` (the env refused a non-finite action) of each step, ``(..., K, L)``."""
+
+    v: jax.Array
+    angle: jax.Array
+    velocity: jax.Array
+    reward: jax.Array
+    invalid: jax.Array
+
+
+def kicked_episode(env: PendulumSwingup, act: Controller, carry: Any, features: Callable[[State], Any],
+                   start: jax.Array, kick_step: jax.Array, kick: jax.Array, key: jax.Array, length: int):
+    """One episode of ``length`` steps from ``env.reset_to(*start)`` in which, at step ``kick_step``, the angular
+    velocity jumps by ``kick`` rad/s before the controller acts (a push; the frames show it from the next step on).
+    Returns ``(features of the states 0 … L stacked, rewards (L,), invalid (L,))``. Pure: jit/vmap at the edge."""
+    state = env.reset_to(start[0], start[1])
+
+    def body(c, xs):
+        s, ctrl = c
+        t, k = xs
+        qvel = s.data.qvel + jnp.where(t == kick_step, kick, 0.0).astype(s.data.qvel.dtype)
+        s = s.replace(data=s.data.replace(qvel=qvel), info={**s.info, "angular_velocity": qvel[0]})
+        action, ctrl = act(ctrl, s, k)
+        s = env.step(s, action)
+        return (s, ctrl), {"features": features(s), "reward": s.reward, "invalid": s.info["invalid_action"] > 0}
+
+    _, trace = jax.lax.scan(body, (state, carry), (jnp.arange(length), jax.random.split(key, length)))
+    stacked = jax.tree.map(lambda first, rest: jnp.concatenate([first[None], rest]), features(state),
+                           trace["features"])
+    return stacked, trace["reward"], trace["invalid"]
+
+
+def verdict_starts(keys: jax.Array, kick: float) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Per episode key: the start ``(angle, velocity)`` — the task's, as ``env.reset`` draws it from the first half
+    of ``split(key)`` — the signed kick (random sign) and the controller's key."""
+
+    def one(key):
+        k_reset, k_act = jax.random.split(key)
+        angle = jax.random.uniform(k_reset, (), minval=-jnp.pi, maxval=jnp.pi)
+        k_act, k_sign = jax.random.split(k_act)
+        sign = jnp.where(jax.random.bernoulli(k_sign), 1.0, -1.0)
+        return jnp.stack([angle, jnp.zeros(())]), sign * kick, k_act
+
+    return jax.vmap(one)(keys)
+
+
+def margin_starts(key: jax.Array, kicks: jax.Array, max_angle_deg: float = 2.0):
+    """Margin episodes: upright at rest within ``max_angle_deg``, one per signed kick; their controller keys."""
+    k_angle, k_act = jax.random.split(key)
+    angle = jnp.deg2rad(max_angle_deg) * jax.random.uniform(k_angle, kicks.shape, minval=-1.0, maxval=1.0)
+    return jnp.stack([angle, jnp.zeros_like(angle)], axis=-1), jax.random.split(k_act, kicks.shape[0])
+
+
+def _tdmpc_kicked(ref_params, ctrl_params, v_variables, starts, kick_steps, kicks, keys, perturbation, *, env, cfg,
+                  lyap_cfg, controller, length, policy_fn):
+    act, carry = make_controller(ctrl_params, cfg, controller, policy_fn, perturbation)
+    features = _v_features(ref_params, v_variables, cfg, lyap_cfg)
+
+    def one(start, kick_step, kick, key):
+        stacked, reward, invalid = kicked_episode(env, act, carry, features, start, kick_step, kick, key, length)
+        return VerdictTrace(stacked["v"], stacked["angle"], stacked["velocity"], reward, invalid)
+
+    return jax.vmap(one)(starts, kick_steps, kicks, keys)
+
+
+@partial(jax.jit, static_argnames=_STATIC)
+def population_kicked_v(ref_params, population_params, v_variables, starts, kick_steps, kicks, keys, *,
+                        env: PendulumSwingup, cfg: TDMPCConfig, lyap_cfg: LyapunovConfig, controller: str = "policy",
+                        length: int | None = None, policy_fn: PolicyFn | None = None,
+                        perturbation: ActionPerturbation | None = None) -> VerdictTrace:
+    """Kicked episodes (``kicked_episode``) of ``P`` TD-MPC controllers (a leading axis on every leaf of
+    ``population_params``, and of ``perturbation`` if given), each on the same ``K`` episodes: ``starts`` ``(K, 2)``,
+    ``kick_steps``, ``kicks`` ``(K,)``, ``keys`` ``(K,)``; scored by V on the dense reference encoder. Traces
+    ``(P, K, length + 1)``."""
+    run = partial(_tdmpc_kicked, env=env, cfg=cfg, lyap_cfg=lyap_cfg, controller=controller, length=length,
+                  policy_fn=policy_fn)
+    return jax.vmap(run, in_axes=(None, 0, None, None, None, None, None, 0))(
+        ref_params, population_params, v_variables, starts, kick_steps, kicks, keys, perturbation)

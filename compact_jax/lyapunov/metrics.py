@@ -222,19 +222,25 @@ def to_python(tree: Any) -> Any:
 
 # -- calibration and validation of the verdict (numpy, host side) -------------------------------------------------
 def calibrate_criteria(v: np.ndarray, angle: np.ndarray, v_still: np.ndarray, v_hanging: float, hold: int = 20,
-                       tolerance_deg: float = 8.0, balance_after: int = 5) -> tuple[StabilityCriteria, dict]:
+                       tolerance_deg: float = 8.0, balance_after: int = 5, quantile: float = 1.0
+                       ) -> tuple[StabilityCriteria, dict]:
     """``StabilityCriteria`` from a calibration split of the dense loop: V traces ``v`` and hinge angles ``angle``
     ``(N, T+1)`` of ``N`` task episodes (not used to train V), and ``v_still``: V of the pole held still at angles
     across the balancing dead zone (the pixel jitter at the top, without the loop's motion).
 
-    - noise floor, ``band = final``: the largest V on a balancing pole, i.e. over every calibration episode's states
-      from ``balance_after`` steps after it settled by angle (within ``tolerance_deg`` for good) and over
-      ``v_still``;
-    - ``rise_tol``: the largest ``max_rise`` (climb of V above the band) of any calibration episode that settles.
+    - noise floor, ``band = final``: the ``quantile`` (over episodes) of the largest V on a balancing pole, i.e. of
+      each calibration episode's states from ``balance_after`` steps after it settled by angle (within
+      ``tolerance_deg`` for good), and at least the largest V of ``v_still``;
+    - ``rise_tol``: the ``quantile`` of ``max_rise`` (climb of V above the band) over the calibration episodes that
+      settle.
 
-    Both are maxima over ``N`` exchangeable episodes, so a fresh dense episode exceeds either with probability at most
-    ``1 / (N + 1)`` (a conformal bound; ``info["conformal_level"]``). Returns the criteria and what was measured.
+    A quantile, not the maximum: the maximum of ``N`` episodes is one outlier (τ = 6.47 let setbacks of 14 % of
+    V(hanging) pass); at ``quantile`` q each criterion rejects a fresh dense episode with probability about 1 − q
+    (conformally, at most ``(N − ⌈q(N + 1)⌉ + 1)/(N + 1)``: ``info["false_rejection_bound"]``), a stated
+    false-rejection rate. ``quantile = 1`` is the maximum. Returns the criteria and what was measured.
     """
+    if not 0.5 <= quantile <= 1.0:
+        raise ValueError(f"quantile must be in [0.5, 1], got {quantile}")
     v, angle = np.asarray(v, np.float64), np.asarray(angle, np.float64)
     if v.ndim != 2 or v.shape != angle.shape or v.shape[0] < 1:
         raise ValueError(f"need v and angle of one shape (N, T+1), got {v.shape} and {angle.shape}")
@@ -245,16 +251,20 @@ def calibrate_criteria(v: np.ndarray, angle: np.ndarray, v_still: np.ndarray, v_
     t = np.arange(v.shape[1])[None]
     balancing = settled[:, None] & (t >= truth["angle_settle_step"][:, None] + balance_after)
     per_episode_floor = np.where(balancing, v, -np.inf).max(axis=1)[settled]
-    band = float(max(per_episode_floor.max(), np.max(v_still)))
+    band = float(max(_upper_quantile(per_episode_floor, quantile), np.max(v_still)))
     probe = StabilityCriteria(band=band, final=band, rise_tol=0.0, hold=hold, v_scale=float(v_hanging))
     max_rise = np.asarray(episode_metrics(v[settled].astype(np.float32), probe)["max_rise"])
-    criteria = StabilityCriteria(band=band, final=band, rise_tol=float(max_rise.max()), hold=hold,
+    criteria = StabilityCriteria(band=band, final=band, rise_tol=_upper_quantile(max_rise, quantile), hold=hold,
                                  v_scale=float(v_hanging))
     n = int(settled.sum())
+    rank = min(n, math.ceil(quantile * (n + 1)))
     info = {
         "episodes": int(v.shape[0]),
         "settled_episodes": n,
-        "conformal_level": 1.0 - 1.0 / (n + 1),
+        "quantile": quantile,
+        "false_rejection_bound": (n - rank + 1) / (n + 1),
+        "band_false_rejections": int(np.sum(per_episode_floor > band)),
+        "rise_false_rejections": int(np.sum(max_rise > criteria.rise_tol)),
         "balancing_v_quantiles": dict(zip(("50", "90", "99", "max"),
                                           np.percentile(per_episode_floor, [50, 90, 99, 100]).round(4).tolist())),
         "still_pole_v_max": float(np.max(v_still)),
@@ -262,6 +272,12 @@ def calibrate_criteria(v: np.ndarray, angle: np.ndarray, v_still: np.ndarray, v_
                                        np.percentile(max_rise, [50, 90, 99, 100]).round(4).tolist())),
     }
     return criteria, info
+
+
+def _upper_quantile(x: np.ndarray, q: float) -> float:
+    """The conformal upper quantile: the ``⌈q (N + 1)⌉``-th smallest of ``N`` values (the largest if beyond)."""
+    x = np.sort(np.asarray(x, np.float64).ravel())
+    return float(x[min(x.size, math.ceil(q * (x.size + 1))) - 1])
 
 
 def steps_to_settle(angle: np.ndarray, tolerance_deg: float = 8.0) -> tuple[np.ndarray, np.ndarray]:

@@ -25,7 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from compact_jax.lyapunov.metrics import controller_entry
+from compact_jax.lyapunov.calibration import verdict_traces
+from compact_jax.lyapunov.verdict import VerdictConfig, episode_verdict, rate, stable_at_risk, summary
 from compact_jax.pruning import removed_params, round_kept_units, sparsity
 from compact_jax.search.cmaes import SearchConfig
 from compact_jax.search.evaluate import evaluate_population
@@ -94,15 +95,61 @@ def search_candidates(problem: Problem, search: SearchState, round_kept: int | N
     return Candidates(tuple(found), tuple(cs), s, bool(search.candidates))
 
 
+# -- the full verdict (``compact_jax.lyapunov.verdict``): task + hold + kick, on fresh starts --------------------
+def finite_params(population) -> np.ndarray:
+    """Per controller (leading axis), whether every parameter is finite."""
+    leaves = [np.asarray(x).reshape(np.shape(x)[0], -1) for x in jax.tree_util.tree_leaves(population)]
+    return np.all(np.concatenate([np.isfinite(x) for x in leaves], axis=1), axis=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class VerdictJudgement:
+    """The dense controller (row 0) and ``P`` others on the same verdict episodes: ``per_episode`` verdicts
+    (``verdict.episode_verdict``, arrays ``(P+1, K)``) and the V / angle traces."""
+
+    per_episode: dict[str, np.ndarray]
+    v: np.ndarray
+    angle: np.ndarray
+
+    @property
+    def dense_certified(self) -> np.ndarray:
+        return self.per_episode["certified"][0]
+
+    def failures(self) -> np.ndarray:
+        """Per pruned controller, the episodes certified for the dense loop on which it is not certified."""
+        return np.sum(self.dense_certified[None] & ~self.per_episode["certified"][1:], axis=1)
+
+
+def verdict_judge(problem: Problem, cs, keys, controllers=None, verdict: VerdictConfig = VerdictConfig()
+                  ) -> VerdictJudgement:
+    """The dense controller and those pruned with ``cs`` (or ``controllers``: params at the dense shapes with a
+    leading axis) on the verdict episodes ``keys``; non-finite parameters fail every episode."""
+    pruned = problem.pruned(np.stack([np.asarray(ci, np.float32) for ci in cs])) if controllers is None else controllers
+    both = jax.tree.map(lambda d, p: jnp.concatenate([d[None], p]), problem.params, pruned)
+    setup = problem.setup
+    tr = verdict_traces(problem.params, problem.v_variables, keys, env=setup.env, cfg=setup.cfg,
+                        lyap_cfg=setup.lyap_cfg, controller=setup.controller, verdict=verdict, population=both)
+    per_episode = episode_verdict(tr["v"], tr["angle"], tr["velocity"], tr["reward"], tr["invalid"],
+                                  setup.criteria, verdict, setup.env.episode_length, finite_params(both))
+    return VerdictJudgement(per_episode, tr["v"], tr["angle"])
+
+
+def _chunks(n: int, size: int):
+    return [(i, min(n, i + size)) for i in range(0, n, size)]
+
+
 @dataclasses.dataclass(frozen=True)
 class Selection:
-    """The candidates judged on ``episodes`` fresh starts: which were stable wherever V certifies the dense loop
-    (``ok``), and the ``pick`` — the best by score among those, else the most stable (``found`` is False then)."""
+    """The candidates tested sequentially on up to ``episodes`` fresh starts, each dropped at its first failure (an
+    episode certified for the dense loop on which it is not): ``ok`` the survivors, ``tested`` the episodes each saw,
+    and the ``pick`` — the best by score among the survivors, else the candidate that lasted longest (``found`` is
+    False then)."""
 
     candidates: Candidates
     episodes: int
-    judgement: Judgement
     ok: np.ndarray
+    tested: np.ndarray
+    return_mean: np.ndarray
     found: bool
     pick: int
 
@@ -121,76 +168,144 @@ class Selection:
         return float(self.candidates.sparsity[self.pick])
 
 
-def select_candidate(problem: Problem, objective: Objective, candidates: Candidates, seed: int,
-                     episodes: int) -> Selection:
-    """Judge every candidate on ``episodes`` starts of the selection stream and pick one."""
-    judgement = judge(problem, candidates.coefficients, episode_keys(seed, SELECTION_STREAM, episodes))
-    stable = judgement.stable_on_certified
-    ok = stable >= 1.0
-    score = np.asarray(objective.score(candidates.sparsity, {"return_mean": judgement.return_mean}))
+def select_candidate(problem: Problem, objective: Objective, candidates: Candidates, seed: int, episodes: int,
+                     verdict: VerdictConfig = VerdictConfig(), chunk: int = 10) -> Selection:
+    """Test the candidates on ``episodes`` starts of the selection stream, ``chunk`` at a time, with the full
+    verdict; a candidate leaves at its first failure (cheap where most fail), so the pick has passed every one."""
+    n = len(candidates.coefficients)
+    keys = episode_keys(seed, SELECTION_STREAM, episodes)
+    alive, tested = np.ones(n, bool), np.zeros(n, int)
+    returns = [[] for _ in range(n)]
+    for lo, hi in _chunks(episodes, chunk):
+        idx = np.flatnonzero(alive)
+        if idx.size == 0:
+            break
+        j = verdict_judge(problem, [candidates.coefficients[i] for i in idx], keys[lo:hi], verdict=verdict)
+        fails = j.failures()
+        for row, i in enumerate(idx):
+            tested[i] += hi - lo
+            returns[i] += j.per_episode["return"][row + 1].tolist()
+            alive[i] = fails[row] == 0
+    mean_return = np.asarray([np.mean(r) if r else np.nan for r in returns])
+    ok = alive & (tested == episodes)
+    score = np.asarray(objective.score(candidates.sparsity, {"return_mean": np.nan_to_num(mean_return)}))
     found = candidates.any_feasible and bool(ok.any())
-    pick = int(np.argmin(np.where(ok, score, np.inf))) if found else int(np.lexsort((score, -stable))[0])
-    return Selection(candidates, episodes, judgement, ok, found, pick)
+    pick = int(np.argmin(np.where(ok, score, np.inf))) if found else int(np.lexsort((score, -tested))[0])
+    return Selection(candidates, episodes, ok, tested, mean_return, found, pick)
 
 
 @dataclasses.dataclass(frozen=True)
 class Verification:
-    """The picked controller next to the dense one on ``episodes`` starts of the verification stream:
-    ``dense`` / ``pruned`` metrics (``controller_entry``), the episodes where V certifies the dense loop, the
-    fraction of those on which the pruned one is stable (``None`` if V certifies none), and the V / angle traces
-    (dense row 0) for the figure."""
+    """A controller next to the dense one on fresh verdict episodes of a ``stream``, run ``chunk`` at a time until
+    ``requested`` or until the verdict can no longer pass (``stopped_early``). ``certified_on``: its certified
+    episodes among those certified for the dense loop, with the Clopper–Pearson interval; ``stable``: the lower
+    bound clears ``1 − risk``; ``dense`` / ``pruned``: ``verdict.summary`` of every episode run (with the names the
+    tables read: ``stable_fraction`` = certified, ``settled_fraction``, ``violations``, ``return_mean``); ``margin``:
+    the disturbance margins (``{"dense", "pruned"}``, kicks in rad/s) if measured; V / angle traces (dense row 0)."""
 
     episodes: int
+    requested: int
+    stream: int
+    risk: float
     dense: dict[str, Any]
     pruned: dict[str, Any]
-    dense_certified_episodes: int
-    pruned_stable_on_certified: float | None
+    certified_on: dict[str, Any]
+    stopped_early: bool
     v: np.ndarray
     angle: np.ndarray
+    margin: dict[str, Any] | None = None
+
+    @property
+    def dense_certified_episodes(self) -> int:
+        return self.certified_on["n"]
+
+    @property
+    def pruned_stable_on_certified(self) -> float | None:
+        return self.certified_on["rate"]
 
     @property
     def stable(self) -> bool:
-        """Stable in every verification episode on which V certifies the dense loop (and V certifies one)."""
-        return self.pruned_stable_on_certified is not None and self.pruned_stable_on_certified >= 1.0
+        return stable_at_risk(self.certified_on["k"], self.certified_on["n"], self.risk)
 
     @property
     def no_worse_than_dense(self) -> bool:
         return bool(self.pruned["stable_fraction"] >= self.dense["stable_fraction"])
 
+    def with_margin(self, margin: dict[str, Any]) -> "Verification":
+        return dataclasses.replace(self, margin=margin)
+
     def to_dict(self) -> dict[str, Any]:
-        return {"episodes": self.episodes, "seed_stream": VERIFICATION_STREAM, "dense": self.dense,
-                "pruned": self.pruned, "dense_certified_episodes": self.dense_certified_episodes,
+        lo, hi = self.certified_on["interval"]
+        return {"episodes": self.episodes, "requested_episodes": self.requested, "seed_stream": self.stream,
+                "stopped_early": self.stopped_early, "risk": self.risk,
+                "dense_certified_episodes": self.dense_certified_episodes,
+                "certified_rate": self.pruned_stable_on_certified, "certified_interval": [lo, hi],
+                "settled_rate": self.pruned["settled_fraction"], "return_mean": self.pruned["return_mean"],
+                "dense_return_mean": self.dense["return_mean"], "margin": self.margin, "stable": self.stable,
+                "dense": self.dense, "pruned": self.pruned,
                 "pruned_stable_on_certified": self.pruned_stable_on_certified,
                 "no_worse_than_dense": self.no_worse_than_dense}
 
+    def verdict_line(self) -> str:
+        """The sentence a user signs, e.g. "stable on 100/100 fresh episodes: certified rate ≥ 97.0 % at 95 %
+        confidence"."""
+        k, n = self.certified_on["k"], self.certified_on["n"]
+        lo = self.certified_on["lower_bound"]
+        word = "stable" if self.stable else "NOT stable"
+        early = f" (stopped after {self.episodes} of {self.requested}: it can no longer pass)" if self.stopped_early else ""
+        return (f"{word} on {k}/{n} fresh episodes where the dense loop is certified: certified rate >= "
+                f"{100 * lo:.1f} % at 95 % confidence (needs >= {100 * (1 - self.risk):.1f} %){early}")
 
-def verify(problem: Problem, c, seed: int, episodes: int, controller=None) -> Verification:
-    """The controller pruned with ``c`` (or ``controller``: its params at the dense shapes, e.g. fine-tuned) and
-    the dense one on ``episodes`` starts of the verification stream."""
+
+def _table(per_episode: dict[str, np.ndarray], row: int, confidence: float = 0.95) -> dict[str, Any]:
+    m = {k: v[row] for k, v in per_episode.items()}
+    out = summary(m, confidence)
+    out.update(stable_fraction=out["certified"]["rate"], settled_fraction=out["settled"]["rate"],
+               angle_settled_fraction=out["settled"]["rate"],
+               violations=int(np.sum(m["violations"])), all_stable=bool(np.all(m["certified"])))
+    return out
+
+
+def verify(problem: Problem, c, seed: int, episodes: int, controller=None, verdict: VerdictConfig = VerdictConfig(),
+           stream: int = VERIFICATION_STREAM, chunk: int = 20, early_stop: bool = True) -> Verification:
+    """The controller pruned with ``c`` (or ``controller``: its params at the dense shapes, e.g. fine-tuned) and the
+    dense one on up to ``episodes`` verdict episodes of ``stream``, ``chunk`` at a time; with ``early_stop`` it stops
+    once the verdict can no longer pass even if every remaining episode did."""
     controllers = None if controller is None else jax.tree.map(lambda x: jnp.asarray(x)[None], controller)
-    judgement = judge(problem, [c], episode_keys(seed, VERIFICATION_STREAM, episodes), controllers)
-    raw, kept = judgement.raw, judgement.stable_on_dense_certified[0]
+    keys = episode_keys(seed, stream, episodes)
+    parts = []
+    stopped = False
+    for lo, hi in _chunks(episodes, chunk):
+        parts.append(verdict_judge(problem, [c], keys[lo:hi], controllers, verdict))
+        per = {k: np.concatenate([p.per_episode[k] for p in parts], axis=1) for k in parts[0].per_episode}
+        on = per["certified"][0]
+        k_on, n_on = int(np.sum(on & per["certified"][1])), int(on.sum())
+        rest = episodes - hi
+        if early_stop and rest > 0 and not stable_at_risk(k_on + rest, n_on + rest, verdict.risk, verdict.confidence):
+            stopped = True
+            break
+    run = per["certified"].shape[1]
     return Verification(
-        episodes=episodes,
-        dense=controller_entry(raw["aggregate"], 0),
-        pruned=controller_entry(raw["aggregate"], 1),
-        dense_certified_episodes=int(np.asarray(raw["per_episode"]["stable"][0]).sum()),
-        pruned_stable_on_certified=None if np.isnan(kept) else float(kept),
-        v=raw["v"],
-        angle=raw["angle"],
-    )
+        episodes=run, requested=episodes, stream=stream, risk=verdict.risk,
+        dense=_table(per, 0, verdict.confidence), pruned=_table(per, 1, verdict.confidence),
+        certified_on=rate(k_on, n_on, verdict.confidence), stopped_early=stopped,
+        v=np.concatenate([p.v for p in parts], axis=1), angle=np.concatenate([p.angle for p in parts], axis=1))
 
 
 def search_result(problem: Problem, objective: Objective, config: SearchConfig, search: SearchState,
                   selection: Selection, verification: Verification, certification: dict,
-                  round_kept: dict | None) -> dict[str, Any]:
+                  round_kept: dict | None, c=None, candidate: int | None = -1) -> dict[str, Any]:
     """The numbers of a finished coefficient search for ``results.json`` (the CLI adds what names the run).
 
     ``round_kept``: ``{"multiple", "groups"}`` when the candidates were rounded, else ``None``.
     """
-    groups, c, chosen = problem.groups, selection.coefficients, selection.chosen
+    # ``candidate``: the index of the saved candidate (default the pick; None: a controller the search did not
+    # offer, a back-off probe -- then ``round_kept.search_*`` and ``search_metrics`` describe the pick it came from)
+    groups = problem.groups
+    chosen = selection.chosen if candidate in (-1, None) else selection.candidates.found[candidate]
+    c = selection.coefficients if c is None else np.asarray(c, np.float32)
     controller_total, controller_sparse = controller_sparsity(groups, c, problem.setup.controller)
-    s_chosen = selection.sparsity
+    s_chosen = float(sparsity(groups, problem.params, jnp.asarray(c)))
     return {
         **({"target": [objective.target_low, objective.target_high],
             "in_target": bool(objective.gap(s_chosen) <= 0)} if objective.kind == TARGET else {}),
@@ -210,11 +325,15 @@ def search_result(problem: Problem, objective: Objective, config: SearchConfig, 
         "selection": {"episodes": selection.episodes, "seed_stream": SELECTION_STREAM,
                       "candidates": len(selection.candidates.found),
                       "candidates_stable": int(selection.ok.sum()), "picked_generation": chosen.generation,
-                      "stable_on_certified": selection.judgement.stable_on_certified.round(4).tolist(),
+                      "picked_sparsity": selection.sparsity, "passed": selection.ok.tolist(),
+                      "episodes_tested": selection.tested.tolist(),
+                      "return_mean": [None if not np.isfinite(r) else round(float(r), 2)
+                                      for r in selection.return_mean],
                       "sparsity": selection.candidates.sparsity.round(6).tolist()},
         "verification": verification.to_dict(),
         "stable": verification.stable,
         "stable_all_episodes": bool(verification.pruned["all_stable"]),
+        "verdict": verification.verdict_line(),
         "return_mean": verification.pruned["return_mean"],
         "dense_return_mean": verification.dense["return_mean"],
         "certified_starts": certification,
