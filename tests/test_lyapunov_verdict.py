@@ -101,6 +101,9 @@ def test_margin_is_the_largest_kick_below_which_everything_recovered():
     angle[0, -1] = 1.0  # one +0.5 push fails: no margin at all
     out = margin(kicks, angle, 20)
     assert out["kick"] == 0.0 and out["recovered_by_kick"]["0.5"] == 0.5
+    angle[0, -1] = 0.0
+    angle[np.abs(kicks) == 1.0, 10] = np.pi  # knocked over by 1 rad/s, swung up again: not a recovery
+    assert margin(kicks, angle, 20)["kick"] == 0.5
 
 
 def test_local_spectral_radius_recovers_a_known_linear_loop():

@@ -304,13 +304,6 @@ def verdict_starts(keys: jax.Array, kick: float) -> tuple[jax.Array, jax.Array, 
     return jax.vmap(one)(keys)
 
 
-def margin_starts(key: jax.Array, kicks: jax.Array, max_angle_deg: float = 2.0):
-    """Margin episodes: upright at rest within ``max_angle_deg``, one per signed kick; their controller keys."""
-    k_angle, k_act = jax.random.split(key)
-    angle = jnp.deg2rad(max_angle_deg) * jax.random.uniform(k_angle, kicks.shape, minval=-1.0, maxval=1.0)
-    return jnp.stack([angle, jnp.zeros_like(angle)], axis=-1), jax.random.split(k_act, kicks.shape[0])
-
-
 def _tdmpc_kicked(ref_params, ctrl_params, v_variables, starts, kick_steps, kicks, keys, perturbation, *, env, cfg,
                   lyap_cfg, controller, length, policy_fn):
     act, carry = make_controller(ctrl_params, cfg, controller, policy_fn, perturbation)

@@ -10,10 +10,13 @@ steps only, which cannot see a loop that settles and then slowly diverges):
 3. **kick** (``recover_steps``): at step ``T + hold`` the angular velocity jumps by ``±kick`` rad/s (a push while
    balancing); the loop must bring V back into the band for the last ``criteria.hold`` steps, and the physical loop
    must *contract*: the largest |θ| over those last steps is at most ``max_contraction`` times the largest |θ| over
-   the ``contraction_window`` steps after the kick. A loop whose upright is weakly unstable (growth 1.01 per step)
-   can hold the band for hundreds of steps from a quiet start, but a push does not die out. Measured on the shipped
-   policy (48 episodes): ratio ≤ 0.024 for the dense loop, ≥ 0.95 for ``unstable:1.01``; 0.5 over the 55 steps
-   between the windows admits a loop that shrinks a deviation by ≥ 1.3 % per step.
+   the ``contraction_window`` steps after the kick. The default 1 rad/s is more than the shipped pixel policy absorbs
+   in place (its margin is 0.4 rad/s): it usually falls and swings up again, so this phase tests that the loop
+   *returns* and settles again. Slow divergence is caught by the hold and the return together: ``unstable:1.01``
+   (growth 1.01 per step at upright; from a quiet start it can hold the band for 50–600 steps) leaves V's band
+   during the hold in 81 % of episodes and never returns after the push (contraction ≥ 0.95, the dense loop 0.011–
+   0.024). A push inside the balancing basin (≤ the margin) would measure the local growth rate directly; that is
+   the margin's job (below), not the verdict's.
 
    A least-squares ARX fit of the true state near upright over the recovery (``local_spectral_radius``) is reported
    beside it, not judged: on the pixel loop at rest it is fitted to quantisation noise (radius > 1 on 4 % of dense
@@ -29,10 +32,12 @@ controller is called **stable** only where the one-sided 95 % lower bound of its
 the dense loop is certified, is ≥ ``1 − risk`` (``stable_at_risk``); with no failure that needs
 ``episodes_for_risk(risk)`` episodes (59 at risk 0.05; 100/100 states "≥ 97.0 % at 95 % confidence").
 
-The **disturbance margin** (``margin``): from upright at rest (a small random angle), after ``margin_warmup``
-steps of balancing, kicks of growing size ``margin_kicks`` (both signs, ``margin_starts`` starts each); the margin is
-the largest kick from which every smaller or equal kick recovered (the pole back within 8° for the last
-``criteria.hold`` of ``margin_recover_steps`` steps). A pruned loop that is nominally stable but lost its margin is
+The **disturbance margin** (``margin``): verdict episodes (the loop swings up and holds, as in the task) whose push
+at step ``T + hold`` has the sizes ``margin_kicks`` (both signs, ``margin_starts`` starts each); the margin is the
+largest kick from which every smaller or equal kick recovered (after the push, the pole back within 8° for the last
+``criteria.hold`` steps and never beyond 90°: not knocked over). Started from a still pole at the top instead, the
+pixel policy does not balance (three identical frames are not a state it has seen) and every "recovery" was a new
+swing-up. A pruned loop that is nominally stable but lost its margin is
 what breaks on hardware.
 
 Host-side numpy on traces (``closed_loop.verdict_closed_loop``, ``closed_loop.margin_closed_loop`` make them).
@@ -66,14 +71,12 @@ class VerdictConfig:
     local_min_samples: int = 20
     risk: float = 0.05
     confidence: float = 0.95
-    margin_kicks: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0)
+    margin_kicks: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0, 1.5, 2.0)
     margin_starts: int = 2
-    margin_warmup: int = 25
-    margin_recover_steps: int = 100
 
     def __post_init__(self):
-        for name in ("hold_steps", "recover_steps", "contraction_window", "local_lag", "local_min_samples", "margin_starts",
-                     "margin_warmup", "margin_recover_steps"):
+        for name in ("hold_steps", "recover_steps", "contraction_window", "local_lag", "local_min_samples",
+                     "margin_starts"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not (math.isfinite(self.kick) and self.kick > 0):
@@ -95,8 +98,8 @@ class VerdictConfig:
     @preset
     def tiny(cls) -> "VerdictConfig":
         """For tests: short phases, two margin kicks."""
-        return cls(hold_steps=10, recover_steps=30, contraction_window=8, local_min_samples=8, margin_kicks=(0.5, 2.0), margin_starts=1,
-                   margin_warmup=5, margin_recover_steps=25)
+        return cls(hold_steps=10, recover_steps=30, contraction_window=8, local_min_samples=8, margin_kicks=(0.5, 2.0),
+                   margin_starts=1)
 
     def replace(self, **changes) -> "VerdictConfig":
         return dataclasses.replace(self, **changes)
@@ -107,10 +110,6 @@ class VerdictConfig:
 
     def kick_step(self, task_steps: int) -> int:
         return task_steps + self.hold_steps
-
-    @property
-    def margin_length(self) -> int:
-        return self.margin_warmup + self.margin_recover_steps
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -291,14 +290,18 @@ def margin_kicks(config: VerdictConfig) -> np.ndarray:
     return np.tile(np.concatenate([k, -k]), config.margin_starts)
 
 
-def margin(kicks: np.ndarray, angle: np.ndarray, criteria_hold: int, finite=True) -> dict[str, Any]:
+def margin(kicks: np.ndarray, angle: np.ndarray, criteria_hold: int, finite=True, fall_deg: float = 90.0
+           ) -> dict[str, Any]:
     """The largest kick from which this and every smaller kick recovered (``0.0`` if the smallest failed), from
-    margin traces ``angle`` ``(n, L+1)`` of the signed ``kicks`` ``(n,)``; plus the recovered fraction per size."""
+    margin traces ``angle`` ``(n, L+1)`` of the signed ``kicks`` ``(n,)``; plus the recovered fraction per size.
+    Recovered: back within 8° for the last ``criteria_hold`` steps *without falling* (never beyond ``fall_deg`` from
+    upright) — a pole knocked over and swung up again has lost its balance, whatever it does next."""
     kicks, angle = np.asarray(kicks, np.float64), np.asarray(angle, np.float64)
     up = np.abs(angle[..., -criteria_hold:]) < math.radians(UPRIGHT_DEG)
-    recovered = np.all(up, axis=-1) & np.all(np.isfinite(angle), axis=-1) & np.asarray(finite, bool)
-    sizes = np.unique(np.abs(kicks))
-    by_size = {float(s): float(recovered[np.abs(kicks) == s].mean()) for s in sizes}
+    stood = np.all(np.abs(np.nan_to_num(angle, nan=np.pi)) <= math.radians(fall_deg), axis=-1)
+    recovered = np.all(up, axis=-1) & stood & np.all(np.isfinite(angle), axis=-1) & np.asarray(finite, bool)
+    sizes = np.unique(np.round(np.abs(kicks), 6))
+    by_size = {float(s): float(recovered[np.isclose(np.abs(kicks), s)].mean()) for s in sizes}
     held = 0.0
     for s in sizes:
         if by_size[float(s)] < 1.0:

@@ -21,10 +21,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from compact_jax.lyapunov.closed_loop import margin_starts, population_kicked_v
+from compact_jax.lyapunov.closed_loop import population_kicked_v, verdict_starts
 from compact_jax.lyapunov.verdict import VerdictConfig, margin, margin_kicks
 from compact_jax.pruning import sparsity
-from compact_jax.search.problem import Problem
+from compact_jax.search.problem import Problem, episode_keys
 from compact_jax.search.select import Verification, finite_params, verify
 
 CURVE_STREAM = 20  # grid point i: stream 20 + i
@@ -68,12 +68,14 @@ def measure_margins(problem: Problem, cs, seed: int, verdict: VerdictConfig, con
     pruned = problem.pruned(np.stack([np.asarray(c, np.float32) for c in cs])) if controllers is None else controllers
     both = jax.tree.map(lambda d, p: jnp.concatenate([d[None], p]), problem.params, pruned)
     kicks = jnp.asarray(margin_kicks(verdict))
-    starts, keys = margin_starts(jax.random.fold_in(jax.random.key(seed), MARGIN_STREAM), kicks)
     s = problem.setup
-    tr = population_kicked_v(problem.params, both, problem.v_variables, starts,
-                             jnp.full(kicks.shape, verdict.margin_warmup, jnp.int32), kicks, keys, env=s.env,
-                             cfg=s.cfg, lyap_cfg=s.lyap_cfg, controller=s.controller, length=verdict.margin_length)
-    angle, ok = np.asarray(tr.angle), finite_params(both)
+    task = s.env.episode_length
+    starts, _, keys = verdict_starts(episode_keys(seed, MARGIN_STREAM, int(kicks.shape[0])), verdict.kick)
+    kick = verdict.kick_step(task)
+    tr = population_kicked_v(problem.params, both, problem.v_variables, starts, jnp.full(kicks.shape, kick, jnp.int32),
+                             kicks, keys, env=s.env, cfg=s.cfg, lyap_cfg=s.lyap_cfg, controller=s.controller,
+                             length=verdict.length(task))
+    angle, ok = np.asarray(tr.angle)[..., kick:], finite_params(both)
     return [margin(np.asarray(kicks), angle[i], s.criteria.hold, ok[i]) for i in range(angle.shape[0])]
 
 
