@@ -356,8 +356,6 @@ def run_experiment(args, objective: Objective, initial_c, name: str, problem: Pr
     final = before if after is None else after
     boundary = find_boundary(args, last["verifier"], selection, final, allow_back_off=tuned is None)
     c, final = boundary["coefficients"], boundary["verification"]
-    if boundary["backed_off"]:
-        tuned = None  # the fine-tuned controller is the pick's; the one saved is the verified probe
     model_dir, widths = save_model(out / "pruned_model", last["verifier"], c, tuned)
     round_kept = {"multiple": args.round_kept, "groups": list(args.round_groups)} if args.round_kept > 1 else None
     result = {
@@ -402,7 +400,7 @@ def find_boundary(args, problem: Problem, selection, verified: Verification, all
     chosen, backed_off, fallbacks, probes, candidate = None, False, [], [], selection.pick
     pick = CurvePoint(1.0, c_pick, selection.sparsity, verified, "pick")
     if not verified.stable and allow_back_off:
-        order = [i for i in np.argsort(-selection.candidates.sparsity) if selection.ok[i] and i != selection.pick]
+        order = [i for i in np.argsort(selection.score) if selection.ok[i] and i != selection.pick]  # best first
         for n, i in enumerate(order[:3]):
             c_i = selection.candidates.coefficients[i]
             v_i = verify(problem, c_i, args.seed, args.verify_episodes, verdict=verdict,
@@ -429,7 +427,7 @@ def find_boundary(args, problem: Problem, selection, verified: Verification, all
                       and p.sparsity == chosen.sparsity)
     if chosen is None:  # nothing passed: the dense loop is the answer (its own verification, the pick's dense rows)
         zero = np.zeros_like(np.asarray(c_pick, np.float32))
-        chosen = CurvePoint(0.0, zero, 0.0, pick.verification, "dense")
+        chosen = CurvePoint(0.0, zero, 0.0, pick.verification.of_dense(), "dense")
     dense_v = pick.verification.dense
     dense_row = {"alpha": 0.0, "sparsity": 0.0, "kind": "dense", "episodes": dense_v["episodes"],
                  "certified_rate": dense_v["certified"]["rate"], "certified_interval": dense_v["certified"]["interval"],
@@ -471,11 +469,11 @@ def search_round(args, problem: Problem, objective: Objective, config: SearchCon
     stops the search."""
     evaluate = make_evaluator(problem.params, problem.v_variables, keys, problem.setup, problem.compensation,
                               problem.base)
-    round_to = rounder(args, problem)
-    if round_to is not None:  # search over what is deployed: the fitness (and a target band) see rounded widths
-        evaluate = deployed(evaluate, round_to)
     if latency is not None:
         evaluate = with_predicted_latency(evaluate, latency, problem.groups)
+    round_to = rounder(args, problem)
+    if round_to is not None:  # search over what is deployed: fitness, a target band and latency see rounded widths
+        evaluate = deployed(evaluate, round_to)
     resume = args.resume and (here / "search" / CHECKPOINT_DIR).is_dir()
     # The controller and its planner settings belong to the search: a resumed search must judge as it began.
     settings = {"pruning": {"importance": args.importance, "compensation": args.compensation, "ridge": args.ridge,

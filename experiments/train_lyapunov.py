@@ -51,6 +51,7 @@ from experiments import cli
 
 # key streams: fold_in(PRNGKey(seed), stream)
 _TRAIN, _INIT, _CALIB, _CEGIS = 0, 1, 2, 10
+CALIBRATION_SALT = 7919  # calibration keys: split(fold_in(fold_in(key(seed), _CALIB), CALIBRATION_SALT))
 COLLECT_BATCH = 128  # episodes per vmapped collection call
 
 
@@ -228,12 +229,14 @@ def run(args) -> dict:
 def _calibrate(args, env, cfg, ref, lyap_cfg, variables, v_hanging, cost, bar):
     """The criteria at ``--calib-quantile`` on ``--calib-episodes`` verdict episodes of the dense loop (key stream
     ``_CALIB``), what was measured, and V of those episodes."""
-    keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(args.seed), _CALIB), args.calib_episodes)
+    # salted: split(fold_in(key(seed), 2)) would be the search's verification stream (search.problem.episode_keys)
+    keys = jax.random.split(jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(args.seed), _CALIB),
+                                               CALIBRATION_SALT), args.calib_episodes)
     criteria, calibration, traces = calibrate_verdict(
         ref, variables, keys, v_hanging, env=env, cfg=cfg, lyap_cfg=lyap_cfg, controller=args.controller,
         verdict=VerdictConfig.default(), quantile=args.calib_quantile, deadzone_deg=cost.angle_deadzone_deg,
         progress=bar.update)
-    calibration.update({"seed": args.seed, "key_stream": _CALIB})
+    calibration.update({"seed": args.seed, "key_stream": _CALIB, "key_salt": CALIBRATION_SALT})
     return criteria, calibration, traces["v"]
 
 
@@ -244,6 +247,9 @@ def recalibrate(args, out: Path) -> dict:
     cfg, ref = load_agent(checkpoint)
     lyap_cfg, variables, metadata = load_lyapunov(out, ref_params=ref)
     previous = metadata.get("info", {})
+    if previous.get("controller", args.controller) != args.controller:
+        raise ValueError(f"--recalibrate: this V is the cost to go of the {previous['controller']!r} loop; pass "
+                         f"--controller {previous['controller']}")
     cost = SettleCost(**previous["cost"]) if isinstance(previous.get("cost"), dict) else SettleCost()
     _, z_down = equilibrium_latents(env, ref, cfg.model)
     v_hanging = float(lyapunov_value(lyap_cfg, variables, z_down))

@@ -215,12 +215,11 @@ def episode_verdict(v, angle, velocity, reward, invalid, criteria: StabilityCrit
     kick = config.kick_step(task_steps)
     held = {k: np.asarray(x) for k, x in
             episode_metrics(v[..., :kick + 1], dataclasses.replace(criteria, hold=config.hold_steps)).items()}
-    recovery_v = v[..., kick:]
-    v_recovered = np.all(recovery_v[..., -criteria.hold:] <= criteria.band, axis=-1)
+    v_recovered = np.all(v[..., -criteria.hold:] <= criteria.band, axis=-1)
     up = np.abs(angle) < math.radians(UPRIGHT_DEG)
     angle_held = _held_from(up[..., :kick + 1], task_steps)
     angle_recovered = np.all(up[..., -criteria.hold:], axis=-1)
-    radius = local_spectral_radius(angle[..., kick:], velocity[..., kick:], config.local_lag,
+    radius = local_spectral_radius(angle[..., kick + 1:], velocity[..., kick + 1:], config.local_lag,
                                    config.local_max_angle_deg, config.local_min_samples)
     pushed = np.abs(angle[..., kick + 1:kick + 1 + config.contraction_window]).max(axis=-1)
     left = np.abs(angle[..., -criteria.hold:]).max(axis=-1)

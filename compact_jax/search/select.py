@@ -152,6 +152,7 @@ class Selection:
     return_mean: np.ndarray
     found: bool
     pick: int
+    score: np.ndarray | None = None
 
     @property
     def chosen(self) -> Candidate:
@@ -191,7 +192,7 @@ def select_candidate(problem: Problem, objective: Objective, candidates: Candida
     score = np.asarray(objective.score(candidates.sparsity, {"return_mean": np.nan_to_num(mean_return)}))
     found = candidates.any_feasible and bool(ok.any())
     pick = int(np.argmin(np.where(ok, score, np.inf))) if found else int(np.lexsort((score, -tested))[0])
-    return Selection(candidates, episodes, ok, tested, mean_return, found, pick)
+    return Selection(candidates, episodes, ok, tested, mean_return, found, pick, score)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -214,6 +215,7 @@ class Verification:
     v: np.ndarray
     angle: np.ndarray
     margin: dict[str, Any] | None = None
+    confidence: float = 0.95
 
     @property
     def dense_certified_episodes(self) -> int:
@@ -225,7 +227,7 @@ class Verification:
 
     @property
     def stable(self) -> bool:
-        return stable_at_risk(self.certified_on["k"], self.certified_on["n"], self.risk)
+        return stable_at_risk(self.certified_on["k"], self.certified_on["n"], self.risk, self.confidence)
 
     @property
     def no_worse_than_dense(self) -> bool:
@@ -233,6 +235,13 @@ class Verification:
 
     def with_margin(self, margin: dict[str, Any]) -> "Verification":
         return dataclasses.replace(self, margin=margin)
+
+    def of_dense(self) -> "Verification":
+        """The dense loop's own verification on the same episodes (the answer when nothing pruned passes)."""
+        n = self.certified_on["n"]
+        return dataclasses.replace(self, pruned=self.dense, certified_on=rate(n, n, self.confidence),
+                                   stopped_early=False, v=self.v[:1].repeat(2, axis=0),
+                                   angle=self.angle[:1].repeat(2, axis=0))
 
     def to_dict(self) -> dict[str, Any]:
         lo, hi = self.certified_on["interval"]
@@ -254,7 +263,8 @@ class Verification:
         word = "stable" if self.stable else "NOT stable"
         early = f" (stopped after {self.episodes} of {self.requested}: it can no longer pass)" if self.stopped_early else ""
         return (f"{word} on {k}/{n} fresh episodes where the dense loop is certified: certified rate >= "
-                f"{100 * lo:.1f} % at 95 % confidence (needs >= {100 * (1 - self.risk):.1f} %){early}")
+                f"{100 * lo:.1f} % at {100 * self.confidence:g} % confidence (needs >= {100 * (1 - self.risk):.1f} %)"
+                f"{early}")
 
 
 def _table(per_episode: dict[str, np.ndarray], row: int, confidence: float = 0.95) -> dict[str, Any]:
@@ -288,7 +298,7 @@ def verify(problem: Problem, c, seed: int, episodes: int, controller=None, verdi
     return Verification(
         episodes=run, requested=episodes, stream=stream, risk=verdict.risk,
         dense=_table(per, 0, verdict.confidence), pruned=_table(per, 1, verdict.confidence),
-        certified_on=rate(k_on, n_on, verdict.confidence), stopped_early=stopped,
+        certified_on=rate(k_on, n_on, verdict.confidence), stopped_early=stopped, confidence=verdict.confidence,
         v=np.concatenate([p.v for p in parts], axis=1), angle=np.concatenate([p.angle for p in parts], axis=1))
 
 
