@@ -28,9 +28,9 @@ from compact_jax.search.calibration import calibrate_agent
 from compact_jax.search.evaluate import population
 from compact_jax.search.finetune import FinetuneConfig, finetune_pruned
 from compact_jax.search.problem import load_problem
-from compact_jax.tdmpc.rollout import CONTROLLERS
+from compact_jax.tdmpc.controller import CONTROLLERS
 from experiments import cli
-from experiments.coefficient_search import uniform_coefficients
+from compact_jax.search.problem import uniform_coefficients
 
 
 def build_parser():

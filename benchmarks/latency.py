@@ -74,10 +74,10 @@ from compact_jax.pruning.coefficients import n_removed  # noqa: E402
 from compact_jax.search.closed_loop import told_closed_loop_fn, told_example_inputs  # noqa: E402
 from compact_jax.search.compacted import compacted_agent  # noqa: E402
 from compact_jax.tdmpc.checkpoint import load_agent  # noqa: E402
-from compact_jax.tdmpc.controller import CONTROLLERS, controller_step, key_sequence  # noqa: E402
+from compact_jax.tdmpc.controller import CONTROLLERS, controller_kind, controller_step, key_sequence  # noqa: E402
 from compact_jax.tdmpc.model import TOLD, count_params  # noqa: E402
 from experiments import cli  # noqa: E402
-from experiments.export import load_controller_model, package_versions  # noqa: E402
+from compact_jax.deploy.runtimes import load_controller_model, package_versions  # noqa: E402
 
 RUNTIMES = ("jax", "onnxruntime", "iree", "torch")
 BANDS_HZ = (10, 100, 1000)
@@ -143,7 +143,7 @@ class TorchCaller:
 
     def call(self) -> None:
         o = self.obs[self.i % len(self.obs)]
-        if self.controller == "plan":
+        if controller_kind(self.controller).plans:
             self.plan(o, t0=self.i == 0).numpy()
         else:
             with self.torch.no_grad():
@@ -433,7 +433,7 @@ def profile_groups(args, dense: Variant, groups, runtime: str, observations, out
             removed[groups[i].name] = (n, len(variants) - 1)
         with tqdm(total=len(variants), desc=f"profile {controller}: compile", unit="controller") as bar:
             pairs = make_callers(variants, controller, [runtime], observations, args.threads, args.seed, bar)
-        reps, warmup = (args.plan_reps, 2) if controller == "plan" else (args.reps, 20)
+        reps, warmup = (args.plan_reps, 2) if controller_kind(controller).plans else (args.reps, 20)
         times = interleaved([c for _, c in pairs], reps, warmup, f"profile {controller}")
         p50 = [float(np.median(t)) * 1e3 for t in times]
         slopes = {name: 0.0 if j is None else (p50[0] - p50[j]) / n for name, (n, j) in removed.items()}
@@ -520,7 +520,7 @@ def run(args) -> dict:
                 raise cli.fail(str(e)) from None
     floor = matmul_floor(args.threads)
     for controller, pairs in callers.items():
-        reps, warmup = (args.plan_reps, 2) if controller == "plan" else (args.reps, 20)
+        reps, warmup = (args.plan_reps, 2) if controller_kind(controller).plans else (args.reps, 20)
         for runtime in runtimes:  # runtimes one after another: their thread pools would compete if interleaved
             block = [(row, c) for row, c in pairs if row["runtime"] == runtime]
             times = interleaved([c for _, c in block], reps, warmup, f"time {controller} on {runtime}")

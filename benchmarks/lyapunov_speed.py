@@ -27,7 +27,7 @@ from compact_jax.lyapunov.model import LyapunovConfig, init_lyapunov
 from compact_jax.lyapunov.train import LyapunovTrainConfig, fit_lyapunov
 from compact_jax.tdmpc.config import TDMPCConfig
 from compact_jax.tdmpc.model import init_params
-from compact_jax.tdmpc.rollout import CONTROLLERS
+from compact_jax.tdmpc.controller import CONTROLLERS
 from experiments import cli
 
 LENGTH = 200  # agent steps per training episode, as experiments.train_lyapunov

@@ -42,7 +42,7 @@ from compact_jax.search.select import VERIFICATION_STREAM, judge
 from compact_jax.tdmpc.config import MATMULS
 from compact_jax.tdmpc.model import forward_flops
 from compact_jax.tdmpc.planner import plan_flops
-from compact_jax.tdmpc.rollout import CONTROLLERS
+from compact_jax.tdmpc.controller import CONTROLLERS, controller_kind
 from experiments import cli
 
 STEPS = 125  # agent steps per episode
@@ -76,7 +76,8 @@ def build_parser():
 def episode_flops(problem: Problem) -> int:
     """Analytic FLOPs of one closed-loop episode of ``problem``'s controller, scored by V (matrix products)."""
     f = forward_flops(problem.cfg.model)
-    controller = plan_flops(problem.cfg) if problem.setup.controller == "plan" else f["encoder"] + f["pi"]
+    controller = plan_flops(problem.cfg) if controller_kind(problem.setup.controller).plans else \
+        sum(f[c] for c in controller_kind(problem.setup.controller).components)
     v = 2 * sum(math.prod(x.shape) for path, x in jax.tree_util.tree_leaves_with_path(problem.v_variables)
                 if "kernel" in jax.tree_util.keystr(path))
     return STEPS * (controller + f["encoder"] + v)
@@ -117,7 +118,7 @@ def verdict_check(problems: dict[str, Problem], episodes: int, seed: int) -> dic
 
 
 def run(args):
-    if args.controller != "plan" and (args.planner != "full" or args.matmul != ["float32"] or args.verdict_check):
+    if not controller_kind(args.controller).plans and (args.planner != "full" or args.matmul != ["float32"] or args.verdict_check):
         raise ValueError("--planner, --matmul and --verdict-check apply to --controller plan")
     if max(args.blocks) > min(args.population):  # a block holds ceil(P / blocks) >= 1 controllers (in_blocks)
         raise ValueError(f"--blocks {max(args.blocks)} exceeds the population {min(args.population)}: each block "
@@ -125,7 +126,7 @@ def run(args):
     cli.agent_env(args)  # refuses an --integrator other than the agent's
     problem = load_problem(args.checkpoint, controller=args.controller)
     problems = {"float32": problem}
-    if args.controller == "plan":
+    if controller_kind(args.controller).plans:
         agent = agent_planner(args.checkpoint)
         problems = {m: with_planner(problem, planner_config(args.planner, agent, m)) for m in args.matmul}
     out = cli.out_dir(args)
@@ -156,7 +157,7 @@ def run(args):
               "flops_note": "per agent step: the controller (plan_flops / encoder + pi) + reference encoder + V, "
                             "matrix products only; physics and rendering not counted",
               "peak_flops": peaks, "rows": rows, "verdict_check": check}
-    suffix = "" if args.controller == "policy" else f"_{args.controller}"
+    suffix = "" if args.controller == CONTROLLERS[0] else f"_{args.controller}"
     path = atomic_write_json(out / f"search_throughput_{device.platform}{suffix}.json", result)
     print(f"{'matmul':>8} {'P':>4} {'K':>3} {'blocks':>6} {'1st gen (s)':>11} {'gen (s)':>8} {'ctrl-ep/min':>11} "
           f"{'GFLOP/s':>9} {'of peak':>8}")

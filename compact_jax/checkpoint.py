@@ -66,6 +66,19 @@ def check_layout(what: str, found: dict[str, list[int]], expected: dict[str, lis
         raise ValueError(f"{what} do not match the architecture: " + "; ".join(parts))
 
 
+def clean_stale(path: Path) -> None:
+    """What a writer killed mid-``save`` left beside ``path``: half-written ``.NAME.tmp-*`` folders go; a
+    ``.NAME.old-*`` (killed between its two renames) is the previous checkpoint: put back if ``path`` is gone,
+    else removed. (One writer per checkpoint folder, as every run here has.)"""
+    for tmp in path.parent.glob(f".{path.name}.tmp-*"):
+        shutil.rmtree(tmp, ignore_errors=True)
+    for old in sorted(path.parent.glob(f".{path.name}.old-*")):
+        if not path.exists():
+            os.replace(old, path)
+        else:
+            shutil.rmtree(old, ignore_errors=True)
+
+
 def save(path: str | os.PathLike, metadata: dict[str, Any], trees: dict[str, Any]) -> Path:
     """Write the checkpoint folder ``path`` (replacing it): ``metadata`` (JSON; must hold ``format`` and
     ``version``) and one Orbax PyTree per entry of ``trees``. Returns the absolute path."""
@@ -73,6 +86,7 @@ def save(path: str | os.PathLike, metadata: dict[str, Any], trees: dict[str, Any
         raise ValueError("checkpoint metadata needs 'format' and 'version'")
     path = Path(path).absolute()
     path.parent.mkdir(parents=True, exist_ok=True)
+    clean_stale(path)
     tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.tmp-"))
     try:
         checkpointer = ocp.PyTreeCheckpointer()

@@ -43,6 +43,17 @@ def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
     return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
 
 
+def atomic_savez(path: str | os.PathLike, compressed: bool = False, **arrays) -> Path:
+    """``numpy.savez`` (``savez_compressed`` with ``compressed``) atomically."""
+    import io
+
+    import numpy as np
+
+    buf = io.BytesIO()
+    (np.savez_compressed if compressed else np.savez)(buf, **arrays)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
 def atomic_savefig(fig, path: str | os.PathLike, **kwargs) -> Path:
     """Save a matplotlib figure atomically (PNG unless ``format`` says otherwise)."""
     import io
@@ -64,3 +75,22 @@ def ensure_out_dir(path: str | os.PathLike) -> Path:
     except OSError as e:
         raise OSError(f"cannot create output directory {str(path)!r}: {e}") from e
     return path
+
+
+def display_path(path: str | os.PathLike | None) -> str | None:
+    """``path`` for results.json: relative to the working directory when inside it, else absolute."""
+    if path is None:
+        return None
+    absolute = Path(path).absolute()
+    try:
+        return str(absolute.relative_to(Path.cwd()))
+    except ValueError:
+        return str(absolute)
+
+
+class Unfinished(Exception):
+    """Work stopped at its time budget with its checkpoint written; ``result`` says how far it got."""
+
+    def __init__(self, message: str, result: dict):
+        super().__init__(message)
+        self.message, self.result = message, result

@@ -38,7 +38,11 @@ from typing import Any
 
 from compact_jax.envs import PendulumConfig, PendulumSwingup
 from compact_jax.envs.pendulum import INTEGRATORS
-from compact_jax.io import ensure_out_dir
+from compact_jax.pruning import COMPENSATIONS
+from compact_jax.search.finetune import FinetuneConfig
+from compact_jax.pruning.compensation import DEFAULT_RIDGE
+from compact_jax.pruning.importance import DATA_METHODS
+from compact_jax.io import Unfinished, display_path, ensure_out_dir  # noqa: F401 (the CLIs' names)
 from compact_jax.tdmpc import checkpoint as agent_checkpoint
 
 EXIT_BAD_INPUT = 2
@@ -53,14 +57,6 @@ class CLIError(SystemExit):
 
     def __str__(self) -> str:
         return self.message
-
-
-class Unfinished(Exception):
-    """Work stopped at its time budget with its checkpoint written; ``result`` says how far it got."""
-
-    def __init__(self, message: str, result: dict):
-        super().__init__(message)
-        self.message, self.result = message, result
 
 
 def fail(message: str) -> CLIError:
@@ -218,17 +214,6 @@ def out_dir(args: argparse.Namespace) -> Path:
     return ensure_out_dir(args.out)
 
 
-def display_path(path: str | os.PathLike | None) -> str | None:
-    """``path`` for results.json: relative to the working directory when inside it, else absolute."""
-    if path is None:
-        return None
-    absolute = Path(path).absolute()
-    try:
-        return str(absolute.relative_to(Path.cwd()))
-    except ValueError:
-        return str(absolute)
-
-
 def checkpoint_path(args: argparse.Namespace) -> Path:
     """``--checkpoint``, or the shipped agent."""
     return agent_checkpoint.default_checkpoint_path() if args.checkpoint is None else Path(args.checkpoint)
@@ -247,3 +232,42 @@ def agent_env(args: argparse.Namespace) -> PendulumSwingup:
 def free_env(args: argparse.Namespace) -> PendulumSwingup:
     """The env of an agent-free command: ``--integrator`` (default euler)."""
     return PendulumSwingup(PendulumConfig(integrator=args.integrator or "euler"))
+
+
+SEARCH_IMPORTANCE = ("l2", "l1") + DATA_METHODS  # taylor needs a loss the search does not have
+
+
+def add_pruning_args(p: argparse.ArgumentParser) -> None:
+    """How a controller is pruned (every CLI that prunes the way the search does): ``--importance``,
+    ``--compensation``, ``--ridge``, ``--calibration-episodes``."""
+    p.add_argument("--importance", choices=SEARCH_IMPORTANCE, default="obs",
+                   help="unit importance that orders pruning within a group: obs (default: the output error each "
+                        "removal leaves after the least-squares refit, greedy OBS on calibration data), activation, "
+                        "variance (data-driven) or l2, l1 (dense weights)")
+    p.add_argument("--compensation", choices=COMPENSATIONS, default="lstsq",
+                   help="what the layers reading a removed unit do: lstsq (default: refit their kept weights and "
+                        "bias by ridge least squares on calibration data, per candidate), mean (fold the unit's mean "
+                        "into the bias) or none (zero it)")
+    p.add_argument("--ridge", type=non_negative_float, default=DEFAULT_RIDGE,
+                   help=f"ridge of the lstsq refit, relative to the mean input variance (default {DEFAULT_RIDGE})")
+    add_positive(p, "--calibration-episodes", 32,
+                     "dense closed-loop episodes whose states calibrate compensation and importance (default 32)")
+
+
+def add_finetune_args(p) -> None:
+    """The fine-tuning flags shared by this command and the searches (``--finetune-steps`` there)."""
+    p.add_argument("--finetune-batch-size", type=int, default=FinetuneConfig.batch_size,
+                   help=f"observations per distillation step (default {FinetuneConfig.batch_size})")
+    p.add_argument("--finetune-lr", type=positive_float, default=FinetuneConfig.learning_rate,
+                   help=f"Adam learning rate of the distillation (default {FinetuneConfig.learning_rate})")
+    p.add_argument("--finetune-collect-every", type=int, default=FinetuneConfig.collect_every,
+                   help="distillation steps between DAgger collections of the pruned controller's episodes "
+                        f"(default {FinetuneConfig.collect_every})")
+
+
+def finetune_config(args, steps: int) -> FinetuneConfig:
+    try:
+        return FinetuneConfig(steps=steps, batch_size=args.finetune_batch_size, learning_rate=args.finetune_lr,
+                              collect_every=min(args.finetune_collect_every, steps))
+    except ValueError as e:
+        raise ValueError(f"fine-tuning: {e}") from None

@@ -27,11 +27,11 @@ from compact_jax.io import atomic_savefig, atomic_write_json
 from compact_jax.pruning import COMPENSATIONS, prepare, sparsity
 from compact_jax.pruning.compensation import DEFAULT_RIDGE
 from compact_jax.search.evaluate import evaluate_population, population
-from compact_jax.search.problem import (CONTROLLER_COMPONENTS, Problem, component_params, episode_keys,
+from compact_jax.tdmpc.controller import CONTROLLERS, controller_kind
+from compact_jax.search.problem import (Problem, component_params, episode_keys,
                                         load_problem, searched_groups)
 from compact_jax.search.select import VERIFICATION_STREAM
 from experiments import cli
-from experiments.coefficient_search import SEARCH_IMPORTANCE
 
 # the components pruned one at a time: the Q heads count as one (the planner reads min(Q1, Q2))
 COMPONENTS = {"encoder": ("encoder",), "pi": ("pi",), "dynamics": ("dynamics",), "reward": ("reward",),
@@ -55,13 +55,13 @@ def build_parser():
     cli.add_seed(p, help="seed of the calibration and verification starts")
     cli.add_checkpoint(p, "dense TD-MPC agent (default: the shipped agent)")
     p.add_argument("--lyapunov", default=None, help="its Lyapunov function (default: <checkpoint>/lyapunov)")
-    p.add_argument("--controller", choices=sorted(CONTROLLER_COMPONENTS), default="policy",
+    p.add_argument("--controller", choices=CONTROLLERS, default="policy",
                    help="policy (default: encoder and pi) or plan (every component; the MPPI planner, GPU-sized)")
     p.add_argument("--coefficients", default=DEFAULT_COEFFICIENTS,
                    help=f"fractions of each group's units removed (comma-separated; default {DEFAULT_COEFFICIENTS})")
     p.add_argument("--compensations", default="none,lstsq",
                    help=f"compensations compared (comma-separated, of {', '.join(COMPENSATIONS)}; default none,lstsq)")
-    p.add_argument("--importance", choices=SEARCH_IMPORTANCE, default="obs",
+    p.add_argument("--importance", choices=cli.SEARCH_IMPORTANCE, default="obs",
                    help="unit importance that orders pruning within a group (default obs)")
     p.add_argument("--ridge", type=cli.non_negative_float, default=DEFAULT_RIDGE,
                    help=f"ridge of the lstsq refit (default {DEFAULT_RIDGE})")
@@ -146,7 +146,7 @@ def run(args) -> dict:
                            calibrate=any(m != "none" for m in methods))
     out = cli.out_dir(args)
     components = [k for k, comps in COMPONENTS.items()
-                  if set(comps) <= set(CONTROLLER_COMPONENTS[args.controller])]
+                  if set(comps) <= set(controller_kind(args.controller).components)]
     cs, index = [], []
     for component in components:
         for v in values:

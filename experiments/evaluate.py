@@ -40,11 +40,11 @@ from compact_jax.envs.scripted import ScriptedController
 from compact_jax.io import atomic_write_bytes, atomic_write_json
 from compact_jax.tdmpc.checkpoint import load_agent
 from compact_jax.tdmpc.model import count_params
-from compact_jax.tdmpc.rollout import CONTROLLERS as AGENT_CONTROLLERS
+from compact_jax.tdmpc.controller import CONTROLLERS
 from compact_jax.tdmpc.rollout import agent_controller, agent_episodes
 from experiments import cli
 
-CONTROLLERS = ("scripted", *AGENT_CONTROLLERS)
+EVALUATED = ("scripted", *CONTROLLERS)  # the scripted baseline beside the agent's kinds
 BACKENDS = ("mjx", "dm_control")
 
 
@@ -118,7 +118,7 @@ def write_gif(path: Path, frames: np.ndarray, scale: int = 8, fps: int = 25) -> 
 
 def build_parser() -> argparse.ArgumentParser:
     p = cli.parser("python -m experiments.evaluate", __doc__)
-    p.add_argument("--controller", choices=CONTROLLERS, default="scripted",
+    p.add_argument("--controller", choices=EVALUATED, default="scripted",
                    help="scripted (state feedback), plan (TD-MPC planner) or policy (TD-MPC policy network)")
     cli.add_checkpoint(p, "TD-MPC agent checkpoint folder for plan/policy, a pruned model too (default: the shipped "
                           "agent)")

@@ -21,17 +21,25 @@ from JAX (per output, and how many steps exceed ``--tolerance``); the run fails 
 planner, ``value_parity`` also checks its continuous part alone (Eq. 6's values of random sequences), which says
 whether a failing step comes from rounding that MPPI's weights amplify or from a real difference. A format that
 cannot express an op of the controller stops the run with one ``error:`` line naming the op.
+
+Parity that means deployment (``--closed-loop-episodes K``, ``compact_jax.deploy.closed_loop``): every exported
+step runs as the env's controller on K fresh verdict episodes beside JAX's, and the run passes when each format
+gives the same per-episode verdict (certified, settled) on every episode and a mean return within
+``--return-tolerance`` of JAX's; ``results.json["closed_loop"]`` also says where the actions first part (> 1e-3)
+and how far apart they were before. For the planner this replaces the per-step bound as the pass/fail test (the
+per-step numbers are still reported); the policy keeps both.
 """
 
 from __future__ import annotations
 
-import os
+import dataclasses
 import sys
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
+from tqdm.auto import tqdm
 
 from compact_jax.deploy.runtimes import (
     IreeTarget,
@@ -43,32 +51,25 @@ from compact_jax.deploy.runtimes import (
     missing_runtimes,
 )
 from compact_jax.envs.rollout import episode
-from compact_jax.io import atomic_write_bytes, atomic_write_json, atomic_write_text
+from compact_jax.deploy.closed_loop import EpisodeRunner, first_divergence
+from compact_jax.deploy.runtimes import load_controller_model, package_versions
+from compact_jax.io import atomic_savez, atomic_write_bytes, atomic_write_json, atomic_write_text
+from compact_jax.lyapunov.closed_loop import v_features, verdict_starts
+from compact_jax.lyapunov.io import load_criteria, load_lyapunov, lyapunov_path
+from compact_jax.lyapunov.verdict import VerdictConfig, episode_verdict
+from compact_jax.presets import from_preset, preset_names
+from compact_jax.search.planners import PLANNERS, planner_config
 from compact_jax.tdmpc.checkpoint import agent_env, default_checkpoint_path, load_agent
 from compact_jax.tdmpc.controller import CONTROLLERS, controller_step, key_sequence
-from compact_jax.tdmpc.model import TOLD, abstract_params, count_params
+from compact_jax.tdmpc.model import TOLD
 from compact_jax.tdmpc.planner import sequence_values
-from compact_jax.tdmpc.rollout import policy_act
+from compact_jax.tdmpc.controller import policy_act
+from compact_jax.tdmpc.controller import controller_kind
 from experiments import cli
 
 FORMATS = ("stablehlo", "onnx", "iree")
 CROSS_TARGETS = {"rpi5": IreeTarget.raspberry_pi_5(), "rpi4": IreeTarget.raspberry_pi_4(),
                  "orin_nano": IreeTarget.jetson_orin_nano()}
-
-
-def load_controller_model(model: str | os.PathLike | None):
-    """``(cfg, params, info)`` of the agent checkpoint at ``model`` (dense or pruned; default: the shipped agent).
-
-    ``info``: ``{"model", "params", "dense_params", "sparsity"}``; sparsity is removed parameters over the dense
-    architecture's (COM-PACT's definition).
-    """
-    path = default_checkpoint_path() if model is None else Path(model)
-    cfg, params = load_agent(path)
-    dense_params = count_params(abstract_params(cfg.model.with_widths({})))
-    n = count_params(params)
-    info = {"model": cli.display_path(path), "params": n, "dense_params": dense_params,
-            "sparsity": 1.0 - n / dense_params}
-    return cfg, params, info
 
 
 def recorded_observations(env, cfg, params, seed: int, steps: int) -> np.ndarray:
@@ -86,7 +87,7 @@ def recorded_inputs(step, observations: np.ndarray, seed: int) -> tuple[list[lis
     inputs = [step.initial_inputs(observations[0], keys[0])]
     outputs = []
     for t in range(len(observations)):
-        outputs.append([np.asarray(x) for x in (run(*inputs[t]) if step.controller == "plan"
+        outputs.append([np.asarray(x) for x in (run(*inputs[t]) if step.plans
                                                   else (run(*inputs[t]),))])
         if t + 1 < len(observations):
             inputs.append(step.next_inputs(inputs[t], outputs[t], observations[t + 1], keys[t + 1]))
@@ -210,6 +211,9 @@ def build_parser():
                         "(default: the shipped agent)")
     p.add_argument("--controller", choices=CONTROLLERS, default="policy",
                    help="policy (obs -> action) or plan (one MPPI step with its state and key)")
+    p.add_argument("--planner", choices=PLANNERS, default="full",
+                   help="with --controller plan: export the model's own planner (full, default) or "
+                        "PlannerConfig.light() (3 x 268 samples, ~4x fewer FLOPs: for a board too slow for the full one)")
     p.add_argument("--formats", nargs="+", choices=FORMATS, default=list(FORMATS),
                    help="formats to write (default: all three)")
     p.add_argument("--cross-compile", nargs="*", choices=sorted(CROSS_TARGETS), default=[],
@@ -217,8 +221,76 @@ def build_parser():
     cli.add_positive(p, "--steps", 8, "recorded observations (env steps) the parity check uses")
     p.add_argument("--tolerance", type=cli.non_negative_float, default=1e-5,
                    help="largest allowed |export - JAX| on any output")
-    cli.add_seed(p, help="seed of the recorded episode and the planner keys")
+    cli.add_positive(p, "--closed-loop-episodes", 0,
+                     "run each exported controller as the env's controller on this many fresh verdict episodes "
+                     "(task + hold + push, compact_jax.lyapunov.verdict) beside JAX, and compare the per-episode "
+                     "verdicts and the returns (default 0: off; for the planner this is the parity that counts)",
+                     minimum=0)
+    p.add_argument("--return-tolerance", type=cli.fraction, default=0.01,
+                   help="closed loop: largest relative difference of the mean return from JAX's (default 0.01)")
+    p.add_argument("--verdict", choices=preset_names(VerdictConfig), default="default",
+                   help="closed loop: the verdict episodes' phases (default; tiny for tests)")
+    p.add_argument("--dense", default=None,
+                   help="closed loop: the dense agent whose V (DENSE/lyapunov) judges it (default: the shipped agent)")
+    cli.add_seed(p, help="seed of the recorded episode, the planner keys and the closed-loop starts")
+    cli.add_no_progress(p)
     return p
+
+
+CLOSED_LOOP_STREAM = 11  # fold_in(key(seed), 11): the closed-loop parity's starts, apart from the search's streams
+
+
+def closed_loop_parity(step, artifacts: dict, env, args) -> dict:
+    """Every format's step as the controller of ``env`` on ``--closed-loop-episodes`` verdict episodes, and JAX's
+    (``jit`` of the step) on the same: per format, the episodes whose verdict (certified, settled) differs from
+    JAX's, the mean returns and their relative difference, and where the actions first part (> 1e-3)."""
+    dense = default_checkpoint_path() if args.dense is None else Path(args.dense)
+    ref_cfg, ref = load_agent(dense)
+    lyap_cfg, v_variables, meta = load_lyapunov(lyapunov_path(dense), ref_params=ref)
+    criteria, verdict = load_criteria(meta), from_preset(VerdictConfig, args.verdict)
+    keys = jax.random.split(jax.random.fold_in(jax.random.key(args.seed), CLOSED_LOOP_STREAM),
+                            args.closed_loop_episodes)
+    starts, kicks, act_keys = (np.asarray(x) if i < 2 else x for i, x in enumerate(verdict_starts(keys, verdict.kick)))
+    runner = EpisodeRunner(env, v_features(ref, v_variables, ref_cfg, lyap_cfg))
+    runs = {"jax": load_runtime("jax", step.fn),
+            **{fmt: load_runtime(FORMAT_RUNTIMES[fmt], artifacts[fmt]) for fmt in FORMAT_RUNTIMES if fmt in artifacts}}
+    task, length = env.episode_length, verdict.length(env.episode_length)
+    judged, actions = {}, {}
+    with tqdm(total=len(runs) * len(keys), desc="closed loop", unit="episode", disable=args.no_progress) as bar:
+        for name, run in runs.items():
+            eps = []
+            for i in range(len(keys)):
+                eps.append(runner.episode(step, run, starts[i], verdict.kick_step(task), float(kicks[i]), act_keys[i],
+                                          length))
+                bar.update(1)
+            tr = {k: np.stack([e[k] for e in eps]) for k in eps[0]}
+            judged[name] = episode_verdict(tr["v"], tr["angle"], tr["velocity"], tr["reward"], tr["invalid"], criteria,
+                                           verdict, task)
+            actions[name] = tr["actions"]
+    ref_j = judged["jax"]
+    out = {"episodes": len(keys), "seed_stream": CLOSED_LOOP_STREAM, "verdict": verdict.to_dict(),
+           "return_tolerance": args.return_tolerance,
+           "jax": {"certified": int(ref_j["certified"].sum()), "settled": int(ref_j["settled"].sum()),
+                   "return_mean": float(ref_j["return"].mean())}, "formats": {}}
+    for name in runs:
+        if name == "jax":
+            continue
+        j = judged[name]
+        rel = abs(float(j["return"].mean()) - out["jax"]["return_mean"]) / max(abs(out["jax"]["return_mean"]), 1e-9)
+        parted = [first_divergence(actions[name][i], actions["jax"][i], 1e-3) for i in range(len(keys))]
+        out["formats"][name] = {
+            "certified": int(j["certified"].sum()), "settled": int(j["settled"].sum()),
+            "verdict_differs": int(np.sum((j["certified"] != ref_j["certified"]) | (j["settled"] != ref_j["settled"]))),
+            "return_mean": float(j["return"].mean()), "return_relative_difference": rel,
+            "episode_return_max_abs_difference": float(np.max(np.abs(j["return"] - ref_j["return"]))),
+            "first_step_actions_part": parted,
+            "never_part": int(sum(d is None for d in parted)),
+            "max_action_difference_before_parting": max(
+                (float(np.max(np.abs(actions[name][i][:d] - actions["jax"][i][:d]))) for i, d in
+                 enumerate(length if d is None else d for d in parted) if d > 0), default=0.0),
+        }
+        out["formats"][name]["ok"] = out["formats"][name]["verdict_differs"] == 0 and rel <= args.return_tolerance
+    return out
 
 
 def run(args) -> dict:
@@ -227,7 +299,10 @@ def run(args) -> dict:
     missing = missing_runtimes([FORMAT_RUNTIMES[f] for f in args.formats])
     if missing:
         raise ValueError(f"missing packages {missing}: pip install 'compact_jax[deploy]'")
+    if args.planner != "full" and not controller_kind(args.controller).plans:
+        raise ValueError("--planner needs --controller plan")
     cfg, params, info = load_controller_model(args.model)
+    cfg = dataclasses.replace(cfg, planner=planner_config(args.planner, cfg.planner))
     env = agent_env(args.model)  # default: the shipped agent's
     step = controller_step(cfg, params, args.controller)
     observations = recorded_observations(env, cfg, params, args.seed, args.steps)
@@ -244,12 +319,16 @@ def run(args) -> dict:
                                                         for i, n in enumerate(step.output_names)}
         report[fmt]["steps_over_tolerance"] = int((table.max(axis=1, initial=0.0) > args.tolerance).sum())
         report[fmt]["parity_ok"] = report[fmt]["steps_over_tolerance"] == 0
-    np.savez_compressed(out / "recorded.npz", **{f"input_{n}": np.stack([x[i] for x in inputs])
-                                                  for i, n in enumerate(step.input_names)},
-                        **{f"jax_{n}": np.stack([y[i] for y in reference]) for i, n in enumerate(step.output_names)})
-    values = value_parity(cfg, params, observations, args.seed, args.formats) if args.controller == "plan" else None
+    atomic_savez(out / "recorded.npz", compressed=True,
+                 **{f"input_{n}": np.stack([x[i] for x in inputs]) for i, n in enumerate(step.input_names)},
+                 **{f"jax_{n}": np.stack([y[i] for y in reference]) for i, n in enumerate(step.output_names)})
+    plans = controller_kind(args.controller).plans
+    values = value_parity(cfg, params, observations, args.seed, args.formats) if plans else None
+    loop = closed_loop_parity(step, artifacts, env, args) if args.closed_loop_episodes else None
     result = {
         "controller": args.controller,
+        **({"planner": args.planner, "planner_settings": dataclasses.asdict(cfg.planner)}
+           if controller_kind(args.controller).plans else {}),
         **info,
         "integrator": env.config.integrator,
         "inputs": [{"name": n, "shape": list(np.shape(x)), "dtype": str(np.asarray(x).dtype)}
@@ -260,6 +339,7 @@ def run(args) -> dict:
         "tolerance": args.tolerance,
         "formats": report,
         **({} if values is None else {"value_parity": values}),
+        **({} if loop is None else {"closed_loop": loop}),
         "versions": package_versions(),
     }
     atomic_write_json(out / "results.json", result)
@@ -278,8 +358,19 @@ def run(args) -> dict:
         for fmt, v in values["formats"].items():
             print(f"  {fmt:<14} max |dV| {v['max_abs_difference']:.1e} (relative {v['max_relative_difference']:.1e}), "
                   f"elite set differs on {v['elite_set_differs']}/{values['observations']}")
+    if loop is not None:
+        j = loop["jax"]
+        print(f"closed loop, {loop['episodes']} fresh verdict episodes: JAX certified {j['certified']}, settled "
+              f"{j['settled']}, return {j['return_mean']:.1f}")
+        for fmt, r in loop["formats"].items():
+            print(f"  {fmt:<14} certified {r['certified']}, verdict differs on {r['verdict_differs']}, return "
+                  f"{r['return_mean']:.1f} ({100 * r['return_relative_difference']:.2f} % off), actions never part "
+                  f"on {r['never_part']}/{loop['episodes']} -> {'ok' if r['ok'] else 'FAIL'}")
     print(f"wrote {out / 'results.json'}")
-    failed = [f for f, r in report.items() if r.get("parity_ok") is False]
+    # a planning controller is judged by its behaviour in the loop where that was run (module docstring)
+    failed = [f for f, r in report.items() if r.get("parity_ok") is False and not (plans and loop is not None)]
+    if loop is not None:
+        failed += [f"{f} (closed loop)" for f, r in loop["formats"].items() if not r["ok"]]
     if failed:
         print(f"error: {failed} differ from JAX by more than --tolerance {args.tolerance:g}", file=sys.stderr)
         raise SystemExit(1)
@@ -288,20 +379,6 @@ def run(args) -> dict:
 
 def main(argv=None) -> dict:
     return cli.main(run, build_parser(), argv)
-
-
-def package_versions(packages=("jax", "jaxlib", "jax2onnx", "onnxruntime", "iree-base-compiler",
-                                "iree-base-runtime", "torch")) -> dict[str, str | None]:
-    """The installed version of each package (``None`` when absent), for results files."""
-    from importlib import metadata
-
-    out = {}
-    for pkg in packages:
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = None
-    return out
 
 
 if __name__ == "__main__":

@@ -26,30 +26,12 @@ import numpy as np
 from compact_jax.io import atomic_savefig, atomic_write_json
 from compact_jax.pruning import expand
 from compact_jax.search.compacted import load_pruned_agent, save_pruned_agent
-from compact_jax.search.finetune import FinetuneCheckpoint, FinetuneConfig, finetune
-from compact_jax.search.problem import CONTROLLER_COMPONENTS, load_problem
+from compact_jax.search.finetune import FinetuneCheckpoint, finetune
+from compact_jax.search.problem import load_problem
+from compact_jax.tdmpc.controller import CONTROLLERS
 from compact_jax.search.select import verify
 from compact_jax.tdmpc.checkpoint import read_agent_info
 from experiments import cli
-
-def add_finetune_args(p) -> None:
-    """The fine-tuning flags shared by this command and the searches (``--finetune-steps`` there)."""
-    p.add_argument("--finetune-batch-size", type=int, default=FinetuneConfig.batch_size,
-                   help=f"observations per distillation step (default {FinetuneConfig.batch_size})")
-    p.add_argument("--finetune-lr", type=cli.positive_float, default=FinetuneConfig.learning_rate,
-                   help=f"Adam learning rate of the distillation (default {FinetuneConfig.learning_rate})")
-    p.add_argument("--finetune-collect-every", type=int, default=FinetuneConfig.collect_every,
-                   help="distillation steps between DAgger collections of the pruned controller's episodes "
-                        f"(default {FinetuneConfig.collect_every})")
-
-
-def finetune_config(args, steps: int) -> FinetuneConfig:
-    try:
-        return FinetuneConfig(steps=steps, batch_size=args.finetune_batch_size, learning_rate=args.finetune_lr,
-                              collect_every=min(args.finetune_collect_every, steps))
-    except ValueError as e:
-        raise ValueError(f"fine-tuning: {e}") from None
-
 
 def build_parser():
     p = cli.parser("python -m experiments.finetune", __doc__)
@@ -60,11 +42,11 @@ def build_parser():
     p.add_argument("--teacher", default=None,
                    help="the dense agent to distil (default: the one the model records it was cut from)")
     p.add_argument("--lyapunov", default=None, help="V for the verification (default: <teacher>/lyapunov)")
-    p.add_argument("--controller", choices=sorted(CONTROLLER_COMPONENTS), default="policy",
+    p.add_argument("--controller", choices=CONTROLLERS, default="policy",
                    help="policy (default: distil the policy's actions) or plan (every head the planner reads)")
     cli.add_positive(p, "--verify-episodes", 20, "fresh episodes of the before / after verification (default 20)")
     p.add_argument("--resume", action="store_true", help="continue the fine-tuning checkpointed in OUT/checkpoint/")
-    add_finetune_args(p)
+    cli.add_finetune_args(p)
     cli.add_no_progress(p)
     return p
 
@@ -110,7 +92,7 @@ def run(args) -> dict:
         raise FileNotFoundError(f"--model {cli.display_path(model)}: no pruned agent there")
     small_cfg, small, plan = load_pruned_agent(model)
     teacher = teacher_path(model, args.teacher)
-    config = finetune_config(args, args.steps)
+    config = cli.finetune_config(args, args.steps)
     problem = load_problem(teacher, args.lyapunov, args.controller)
     if problem.groups.leaf_paths != plan.groups.leaf_paths or problem.groups.leaf_shapes != plan.groups.leaf_shapes:
         raise ValueError(f"the pruned model {cli.display_path(model)} was not cut from {cli.display_path(teacher)}")

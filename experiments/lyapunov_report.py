@@ -30,7 +30,7 @@ from compact_jax.lyapunov.io import load_criteria, load_lyapunov, lyapunov_path
 from compact_jax.lyapunov.metrics import controller_entry, stability_metrics, to_python
 from compact_jax.tdmpc.checkpoint import load_agent
 from compact_jax.tdmpc.model import init_params
-from compact_jax.tdmpc.rollout import CONTROLLERS
+from compact_jax.tdmpc.controller import CONTROLLERS
 from experiments import cli
 from experiments.plots import plot_v_traces
 

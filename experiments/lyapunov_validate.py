@@ -64,7 +64,7 @@ from tqdm.auto import tqdm
 from compact_jax.envs.reference import REFERENCE_KINDS, make_reference
 from compact_jax.io import atomic_savefig, atomic_write_json
 from compact_jax.lyapunov.calibration import BATCH, verdict_traces
-from compact_jax.lyapunov.closed_loop import ActionPerturbation, _v_features, kicked_episode, verdict_starts
+from compact_jax.lyapunov.closed_loop import ActionPerturbation, v_features, kicked_episode, verdict_starts
 from compact_jax.lyapunov.data import equilibrium_latents
 from compact_jax.lyapunov.io import load_criteria, load_lyapunov, lyapunov_path
 from compact_jax.lyapunov.metrics import accepting_set_tightness, spearman_v_vs_steps_to_settle, to_python
@@ -72,6 +72,7 @@ from compact_jax.lyapunov.model import lyapunov_value
 from compact_jax.lyapunov.verdict import VerdictConfig, episode_verdict, rate
 from compact_jax.presets import from_preset, preset_names
 from compact_jax.tdmpc.checkpoint import load_agent
+from compact_jax.tdmpc.controller import CONTROLLERS, controller_kind
 from experiments import cli
 
 POLICY_KINDS = ("policy", "uniform", "noise", "drop", "flip", "late", "nonfinite")  # one policy population
@@ -165,7 +166,7 @@ def _policy_population(specs, params, checkpoint, lyapunov):
     if uniform:  # only search/ and the CLIs join pruning and the agent
         from compact_jax.pruning import masked_params, sparsity
         from compact_jax.search.problem import load_problem
-        from experiments.coefficient_search import uniform_coefficients
+        from compact_jax.search.problem import uniform_coefficients
 
         problem = load_problem(checkpoint, lyapunov, "policy")
     members, perturbations, sparsities = [], [], []
@@ -197,7 +198,7 @@ def _reference_kicked(ref_params, v_variables, carries, starts, kick_steps, kick
                       length):
     """Verdict episodes of scripted references sharing ``act`` (their carries stacked on a leading axis), scored by
     V on the dense encoder: dict of ``(P, K, ...)`` traces."""
-    features = _v_features(ref_params, v_variables, cfg, lyap_cfg)
+    features = v_features(ref_params, v_variables, cfg, lyap_cfg)
 
     def one(carry, start, kick_step, kick, key):
         stacked, reward, invalid = kicked_episode(env, act, carry, features, start, kick_step, kick, key, length)
@@ -344,7 +345,7 @@ def run(args) -> dict:
                          f"its contraction window ({verdict.recover_steps} - {verdict.contraction_window})")
     policy_specs = [(k, v) for k, v in args.controller if k in POLICY_KINDS]
     reference_specs = [(k, v) for k, v in args.controller if k in REFERENCE_KINDS]
-    has_plan = any(k == "plan" for k, _ in args.controller)
+    has_plan = any(k in CONTROLLERS and controller_kind(k).plans for k, _ in args.controller)
     if policy_specs:
         population, perturbation, sparsities = _policy_population(policy_specs, params, checkpoint, lyapunov)
     out = cli.out_dir(args)

@@ -36,3 +36,68 @@ def plot_v_traces(path: Path, traces: dict[str, dict], colours: dict[str, str], 
     fig.tight_layout()
     atomic_savefig(fig, path)
     plt.close(fig)
+
+
+def plot_search_progress(path: Path, search, objective) -> None:
+    """CMA-ES convergence and every controller evaluated (sparsity against stable fraction); ``search``: a
+    ``SearchState``, ``objective``: its ``Objective`` (a target band is shaded)."""
+    from compact_jax.search.objective import TARGET
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows, ev = search.rows, search.evaluated
+    gens = [r.generation for r in rows]
+    fig, (ax_f, ax_s) = plt.subplots(1, 2, figsize=(12, 4.5))
+    ax_f.plot(gens, [r.fitness_best for r in rows], "o-", ms=3, label="best fitness")
+    ax_f.plot(gens, [r.fitness_mean for r in rows], "-", alpha=0.6, label="mean fitness")
+    ax_f.set(xlabel="generation", ylabel="fitness (minimised)", title="CMA-ES convergence")
+    ax_f.legend()
+    s = 100 * np.asarray(ev.sparsity)
+    sc = ax_s.scatter(s, ev.stable_fraction, c=ev.generation, s=8, cmap="viridis", alpha=0.7)
+    fig.colorbar(sc, ax=ax_s, label="generation")
+    if objective.kind == TARGET:
+        ax_s.axvspan(100 * objective.target_low, 100 * objective.target_high, color="tab:orange", alpha=0.2,
+                     label="target band")
+    if search.best_feasible is not None:
+        ax_s.axvline(100 * search.best_feasible.sparsity, color="tab:green", ls="--", label="best feasible")
+    ax_s.set(xlabel="sparsity (%)", ylabel="stable fraction of the search episodes",
+             title="every controller evaluated")
+    ax_s.legend(loc="lower left")
+    fig.tight_layout()
+    atomic_savefig(fig, path)
+    plt.close(fig)
+
+
+def plot_boundary_curve(path: Path, curve: list[dict], chosen: float | None, risk: float) -> None:
+    """The segment from the dense loop to the pick (COM-PACT's Table 3 along the found direction): certified rate
+    with its 95 % interval, settled rate and return against sparsity; the margin on a second panel."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = sorted(curve, key=lambda r: r["sparsity"])
+    x = np.asarray([100 * r["sparsity"] for r in rows])
+    rate = np.asarray([np.nan if r["certified_rate"] is None else r["certified_rate"] for r in rows])
+    lo = np.asarray([r["certified_interval"][0] for r in rows])
+    hi = np.asarray([r["certified_interval"][1] for r in rows])
+    fig, (ax, ax_m) = plt.subplots(1, 2, figsize=(11, 4))
+    ax.errorbar(x, rate, yerr=[np.nan_to_num(rate - lo), np.nan_to_num(hi - rate)], fmt="o-", capsize=3,
+                label="certified (95 % CI)")
+    ax.plot(x, [r["settled_rate"] for r in rows], "s--", label="settled (angle)")
+    ax.axhline(1 - risk, color="k", ls=":", lw=0.8, label=f"1 - risk = {1 - risk:g}")
+    if chosen is not None:
+        ax.axvline(100 * chosen, color="tab:green", ls=":", label="max stable sparsity")
+    ax.set(xlabel="sparsity (% of TOLD)", ylabel="rate", ylim=(-0.05, 1.05), title="along the found direction")
+    ax.legend(fontsize=7)
+    ax_r = ax.twinx()
+    ax_r.plot(x, [r["return_mean"] for r in rows], "^:", color="tab:gray")
+    ax_r.set(ylabel="return (grey)")
+    ax_m.plot(x, [np.nan if r["margin"] is None else r["margin"]["kick"] for r in rows], "o-")
+    ax_m.set(xlabel="sparsity (% of TOLD)", ylabel="largest kick recovered from (rad/s)", title="disturbance margin")
+    fig.tight_layout()
+    atomic_savefig(fig, path)
+    plt.close(fig)

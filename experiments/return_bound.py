@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import jax
@@ -81,6 +82,18 @@ def read_evaluation(path: str) -> dict:
     missing = [k for k in ("seed", "episodes", "returns") if k not in result]
     if missing:
         raise ValueError(f"--compare {path} lacks {missing}: pass a results.json of experiments.evaluate")
+    def is_int(x):
+        return isinstance(x, int) and not isinstance(x, bool)
+
+    wrong = [k for k, ok in (("seed", is_int(result["seed"]) and result["seed"] >= 0),
+                             ("episodes", is_int(result["episodes"]) and result["episodes"] > 0),
+                             ("returns", isinstance(result["returns"], list) and all(
+                                 isinstance(r, (int, float)) and not isinstance(r, bool) and math.isfinite(r)
+                                 for r in result["returns"])),
+                             ("integrator", isinstance(result.get("integrator", LEGACY_INTEGRATOR), str))) if not ok]
+    if wrong:
+        raise ValueError(f"--compare {path}: {wrong} have the wrong type (seed and episodes integers, returns a list "
+                         "of finite numbers, integrator a string)")
     if len(result["returns"]) != result["episodes"]:
         raise ValueError(f"--compare {path} has {len(result['returns'])} returns for {result['episodes']} episodes")
     result.setdefault("integrator", LEGACY_INTEGRATOR)

@@ -23,8 +23,8 @@ import math
 from compact_jax.paper import EXPERIMENT_I_TARGET, EXPERIMENT_I_TOLERANCE
 from compact_jax.search.objective import Objective
 from experiments import cli
-from experiments.coefficient_search import (add_search_args, finish, matching_groups, run_experiment,
-                                            uniform_coefficients, write_outputs)
+from compact_jax.search.problem import matching_groups, uniform_coefficients
+from experiments.coefficient_search import add_search_args, finish, run_search, write_outputs
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -51,7 +51,7 @@ def run(args) -> dict:
         names = matching_groups(pb, args.start_groups, "--start-groups")
         return uniform_coefficients(pb, (low + high) / 2, names)[list(pb.space.searched)]
 
-    experiment = run_experiment(args, objective, start, "sparsity_target")
+    experiment = run_search(args, objective, start, "sparsity_target")
     write_outputs(experiment, args)
     result = experiment.result
     return finish(result, f"target band [{100 * low:.1f} %, {100 * high:.1f} %]: sparsity "

@@ -34,8 +34,8 @@ from compact_jax.search.objective import Objective
 from compact_jax.search.problem import episode_keys
 from compact_jax.search.select import VERIFICATION_STREAM
 from experiments import cli
-from experiments.coefficient_search import (add_search_args, build_problem, check_search_input, finish,
-                                            run_experiment, uniform_coefficients, write_outputs)
+from compact_jax.search.problem import uniform_coefficients
+from experiments.coefficient_search import add_search_args, finish, prepare, run_search, write_outputs
 
 
 DEFAULT_SWEEP = "0,2,4,6,8,10,12,14"
@@ -104,12 +104,11 @@ def run(args) -> dict:
     if not 0.0 <= args.initial_coefficient <= args.max_coefficient:
         raise ValueError(f"--initial-coefficient must be in [0, --max-coefficient {args.max_coefficient}], "
                          f"got {args.initial_coefficient}")
-    check_search_input(args)  # bad search flags, or --resume without a checkpoint, are refused before any work
-    problem = build_problem(args)
-    experiment = run_experiment(args, Objective.max_sparsity(),
-                                lambda pb: np.full(pb.space.dim, args.initial_coefficient, np.float32),
-                                "stability_boundary", problem=problem)
-    sweep = uniform_sweep(args, problem)
+    inputs = prepare(args)  # bad flags, or --resume without a checkpoint, are refused before any work
+    experiment = run_search(args, Objective.max_sparsity(),
+                            lambda pb: np.full(pb.space.dim, args.initial_coefficient, np.float32),
+                            "stability_boundary", inputs)
+    sweep = uniform_sweep(args, inputs.problem)
     result = experiment.result
     stable_sweep = [r["sparsity"] for r in sweep if r["all_stable"]]
     result.update(uniform_sweep=sweep, uniform_sweep_with=result["searched_with"],

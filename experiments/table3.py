@@ -6,7 +6,7 @@ and V(t) along the episodes at each level.
         [--searched OUT/sparsity_target/results.json OUT/stability_boundary/results.json]
 
 Each level prunes the ``--groups`` (shell patterns of group names; default every group the controller's search
-sets) with one uniform coefficient, the smallest that reaches the level (``coefficient_search.uniform_coefficients``,
+sets) with one uniform coefficient, the smallest that reaches the level (``search.problem.uniform_coefficients``,
 as Experiment II's uniform sweep), pruned the way the searches prune (``--compensation``, default lstsq, and
 ``--importance``, default obs, calibrated on ``--calibration-episodes`` dense episodes), and runs that controller and
 the dense one on
@@ -37,9 +37,9 @@ from compact_jax.search.planners import PLANNERS, agent_planner, planner_config,
 from compact_jax.search.problem import Layout, Problem, episode_keys, load_problem
 from compact_jax.search.select import VERIFICATION_STREAM, judge
 from compact_jax.tdmpc.config import MATMULS
-from compact_jax.tdmpc.rollout import CONTROLLERS
+from compact_jax.tdmpc.controller import CONTROLLERS, controller_kind
 from experiments import cli
-from experiments.coefficient_search import add_pruning_args, matching_groups, uniform_coefficients
+from compact_jax.search.problem import matching_groups, uniform_coefficients
 from experiments.plots import plot_v_traces
 
 DEFAULT_SPARSITIES = "0,5,10,15,20,30"
@@ -68,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     cli.add_positive(p, "--episodes", 5, "fresh episodes per level (default 5)")
     p.add_argument("--max-coefficient", type=cli.number(float, above=0, maximum=1), default=0.95,
                    help="largest coefficient a level may need (default 0.95)")
-    add_pruning_args(p)
+    cli.add_pruning_args(p)
     return p
 
 
@@ -99,11 +99,11 @@ def run(args) -> dict:
     pruned_targets = [t for t in targets if t > 0]
     if not pruned_targets:
         raise ValueError("--sparsities needs at least one level above 0 (the dense controller always runs)")
-    if args.controller != "plan" and (args.planner, args.matmul) != ("full", "float32"):
+    if not controller_kind(args.controller).plans and (args.planner, args.matmul) != ("full", "float32"):
         raise ValueError("--planner and --matmul need --controller plan")
     cli.agent_env(args)  # refuses an --integrator other than the agent's
     planner = planner_config(args.planner, agent_planner(args.checkpoint), args.matmul) \
-        if args.controller == "plan" else None
+        if controller_kind(args.controller).plans else None
 
     def levels_and_searched(pb) -> tuple[list[str], list, list[dict]]:  # a Layout before the calibration, then
         names = matching_groups(pb, args.groups, "--groups")                # the Problem
@@ -170,7 +170,7 @@ def _plot(path: Path, raw: dict, levels, args) -> None:
         traces[name] = {"v": raw["v"][i], "angle": raw["angle"][i]}
         palette[name] = matplotlib.colors.to_hex(colour)
     plot_v_traces(path, traces, palette, f"V along {args.episodes} episodes per sparsity ({args.controller}"
-                                         f"{', ' + args.planner + ' planner' if args.controller == 'plan' else ''})")
+                                         f"{', ' + args.planner + ' planner' if controller_kind(args.controller).plans else ''})")
 
 
 main = cli.command(build_parser, run)

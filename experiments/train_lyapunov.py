@@ -44,8 +44,7 @@ from compact_jax.lyapunov.calibration import calibrate_verdict
 from compact_jax.lyapunov.io import LYAPUNOV_FORMAT, load_lyapunov, save_lyapunov
 from compact_jax.lyapunov.verdict import VerdictConfig
 from compact_jax.lyapunov.model import LyapunovConfig, lyapunov_value
-from compact_jax.lyapunov.train import (LyapunovData, LyapunovTrainConfig, counterexample_weights, decrease_excess,
-                                        fit_lyapunov)
+from compact_jax.lyapunov.train import LyapunovTrainConfig, counterexample_rounds, fit_lyapunov
 from compact_jax.tdmpc.checkpoint import load_agent
 from experiments import cli
 
@@ -85,6 +84,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the band and the rise tolerance are this quantile of the dense calibration episodes' noise "
                         "floors and setbacks (default 0.995: each rejects about 0.5 %% of fresh dense episodes; 1: "
                         "the maximum, one outlier)")
+    p.add_argument("--calib-controllers", nargs="+", choices=DATA_CONTROLLERS, default=None, metavar="CONTROLLER",
+                   help="the dense loops whose verdict episodes calibrate the criteria together (each runs "
+                        "--calib-episodes; default: --controller's alone). The shipped V is calibrated on policy and "
+                        "plan: the verdict judges both, and the planner retries a failed swing-up (a setback of V) "
+                        "more often than the policy (slow on CPU: a GPU call)")
     p.add_argument("--recalibrate", action="store_true",
                    help="keep the V checkpoint in --out, only calibrate its criteria again (on the verdict episodes "
                         "of compact_jax.lyapunov.verdict)")
@@ -159,7 +163,7 @@ def run(args) -> dict:
     kw = dict(env=env, cfg=cfg, controller=args.controller)
     z_star, z_down = equilibrium_latents(env, ref, cfg.model)
     t_start = time.perf_counter()
-    total = args.episodes + args.rounds * args.cegis_episodes + args.calib_episodes
+    total = args.episodes + args.rounds * args.cegis_episodes + args.calib_episodes * len(_calib_controllers(args))
 
     with tqdm(total=total, desc="collect", unit="episode", disable=args.no_progress) as bar:
         k_starts, k_roll = jax.random.split(stream(_TRAIN))
@@ -172,25 +176,17 @@ def run(args) -> dict:
                              "no closed loop to certify; is the agent trained? (try --controller plan)")
         bar.set_description("train V")
         variables, log = fit_lyapunov(data, z_star, stream(_INIT), lyap_cfg, tcfg, progress=False)
-        rounds = []
-        for r in range(args.rounds):
-            bar.set_description(f"counterexamples {r + 1}")
+
+        def fresh(r):
             k_starts, k_roll = jax.random.split(jax.random.fold_in(stream(_CEGIS), r))
-            fresh = _collect(ref, training_starts(k_starts, args.cegis_episodes, max_velocity=args.max_velocity),
-                             k_roll, length=args.length, bar=bar, **kw)
-            new = pendulum_labels(fresh["z"], fresh["angle"], fresh["velocity"], cost)
-            data = LyapunovData.concatenate([data, new])
-            v = lyapunov_value(lyap_cfg, variables, data.z)
-            failed = np.asarray(data.decrease & (data.cost > 0) & (decrease_excess(v, data.cost, tcfg.margin) > 0))
-            n_new = int(failed[-args.cegis_episodes:].sum())
-            data = data.replace(weight=counterexample_weights(v, data, tcfg.margin, args.boost))
-            variables, more = fit_lyapunov(data, z_star, jax.random.fold_in(stream(_INIT), r + 1), lyap_cfg, rcfg,
-                                           progress=False, init=variables)
-            log += more
-            rounds.append({"round": r + 1, "fresh_episodes": args.cegis_episodes,
-                           "fresh_counterexample_steps": n_new,
-                           "fresh_decrease_steps": int(np.asarray(new.decrease & (new.cost > 0)).sum()),
-                           "counterexample_steps_all_data": int(failed.sum()), "final_loss": more[-1]})
+            got = _collect(ref, training_starts(k_starts, args.cegis_episodes, max_velocity=args.max_velocity),
+                           k_roll, length=args.length, bar=bar, **kw)
+            return pendulum_labels(got["z"], got["angle"], got["velocity"], cost)
+
+        data, variables, more, rounds = counterexample_rounds(
+            data, variables, z_star, stream(_INIT), lyap_cfg, tcfg, rcfg, fresh, args.rounds, args.boost,
+            on_round=lambda r: bar.set_description(f"counterexamples {r + 1}"))
+        log += more
         bar.set_description("calibrate")
         v_hanging = float(lyapunov_value(lyap_cfg, variables, z_down))
         criteria, calibration, v_cal = _calibrate(args, env, cfg, ref, lyap_cfg, variables, v_hanging, cost, bar)
@@ -233,11 +229,16 @@ def _calibrate(args, env, cfg, ref, lyap_cfg, variables, v_hanging, cost, bar):
     keys = jax.random.split(jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(args.seed), _CALIB),
                                                CALIBRATION_SALT), args.calib_episodes)
     criteria, calibration, traces = calibrate_verdict(
-        ref, variables, keys, v_hanging, env=env, cfg=cfg, lyap_cfg=lyap_cfg, controller=args.controller,
+        ref, variables, keys, v_hanging, env=env, cfg=cfg, lyap_cfg=lyap_cfg,
+        controllers=_calib_controllers(args),
         verdict=VerdictConfig.default(), quantile=args.calib_quantile, deadzone_deg=cost.angle_deadzone_deg,
         progress=bar.update)
     calibration.update({"seed": args.seed, "key_stream": _CALIB, "key_salt": CALIBRATION_SALT})
     return criteria, calibration, traces["v"]
+
+
+def _calib_controllers(args) -> tuple[str, ...]:
+    return tuple(dict.fromkeys(args.calib_controllers or [args.controller]))
 
 
 def recalibrate(args, out: Path) -> dict:
@@ -254,7 +255,7 @@ def recalibrate(args, out: Path) -> dict:
     _, z_down = equilibrium_latents(env, ref, cfg.model)
     v_hanging = float(lyapunov_value(lyap_cfg, variables, z_down))
     t_start = time.perf_counter()
-    with tqdm(total=args.calib_episodes, desc="calibrate", unit="episode", disable=args.no_progress) as bar:
+    with tqdm(total=args.calib_episodes * len(_calib_controllers(args)), desc="calibrate", unit="episode", disable=args.no_progress) as bar:
         criteria, calibration, _ = _calibrate(args, env, cfg, ref, lyap_cfg, variables, v_hanging, cost, bar)
     results_path = out / "results.json"
     result = json.loads(results_path.read_text()) if results_path.is_file() else {}
@@ -274,7 +275,10 @@ def _print_calibration(result: dict, args, out: Path, wall_s: float) -> None:
     print(f"criteria (quantile {c['quantile']}): band {criteria['band']:.3f} (noise floor), rise_tol "
           f"{criteria['rise_tol']:.3f}, hold {criteria['hold']}; V(hanging) {result['v_hanging']:.1f}")
     lo, hi = full["certified"]["interval"]
-    print(f"calibration split ({args.calib_episodes} verdict episodes): certified {full['certified']['k']}/"
+    for name, row in c.get("by_controller", {}).items():
+        print(f"  {name}: certified {row['certified']['k']}/{row['certified']['n']}, settled {row['settled']['k']}, "
+              f"false rejections {row['false_rejections']}, return {row['return_mean']:.1f}")
+    print(f"calibration split ({full['certified']['n']} verdict episodes): certified {full['certified']['k']}/"
           f"{full['certified']['n']} [{lo:.3f}, {hi:.3f}], settled {full['settled']['k']}, false rejections "
           f"{full['false_rejections']}, false certificates {full['false_certificates']}; local radius median "
           f"{full['local_radius_quantiles']['50']}; {wall_s:.0f} s; wrote V and results to {out}")

@@ -37,6 +37,19 @@ def test_round_trip_and_atomic_replacement(tmp_path):
         checkpoint.save(tmp_path / "bad", {"format": KIND}, {})
 
 
+def test_what_a_killed_save_left_is_cleaned_or_put_back(tmp_path):
+    path = _save(tmp_path / "ckpt", note="first")
+    (tmp_path / ".ckpt.tmp-dead1").mkdir()  # a kill mid-write of the next checkpoint
+    _save(path, note="second")
+    assert [p.name for p in tmp_path.iterdir()] == ["ckpt"]
+    path.rename(tmp_path / ".ckpt.old-123")  # a kill between the two renames: only the previous one is left
+    _save(tmp_path / "other")  # another folder's save touches nothing of this one
+    assert (tmp_path / ".ckpt.old-123").is_dir()
+    checkpoint.clean_stale(path)
+    assert checkpoint.read_metadata(path, KIND, 1, "test checkpoint")["note"] == "second"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt", "other"]
+
+
 def test_clear_errors_for_missing_foreign_and_mismatched_checkpoints(tmp_path):
     with pytest.raises(FileNotFoundError, match="no test checkpoint at"):
         checkpoint.read_metadata(tmp_path / "missing", KIND, 1, "test checkpoint")

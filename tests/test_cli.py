@@ -4,6 +4,7 @@ which is why this whole matrix runs in seconds."""
 
 import importlib
 import json
+import shutil
 import re
 import subprocess
 import sys
@@ -116,6 +117,9 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("experiments.train_lyapunov", ["--episodes", "1"], "--episodes: must be >= 2"),
     ("experiments.return_bound", ["--samples", "10"], "--samples: must be >= 100"),
     ("experiments.return_bound", ["--compare", "MISSING"], "no such file"),
+    ("experiments.return_bound", ["--compare", "BADTYPES"], r"\['seed', 'returns', 'integrator'\] have the wrong type"),
+    ("experiments.export", ["--controller", "policy", "--planner", "light"], "--planner needs --controller plan"),
+    ("experiments.evaluate", ["--controller", "policy", "--checkpoint", "BADENV"], "its env block must be a dict"),
     ("benchmarks.env_throughput", ["--batch", "0"], "--batch: must be >= 1"),
     ("benchmarks.env_throughput", ["--steps", "-3"], "--steps: must be >= 1"),
     ("benchmarks.search_throughput", ["--population", "2"], "--population: must be >= 4"),
@@ -175,8 +179,14 @@ def test_bad_input(command, argv, message, tmp_path, capsys):
     corrupt.mkdir()
     (corrupt / "metadata.json").write_text(json.dumps({"format": "compact_jax.lyapunov", "version": 1}))
     shipped = str(default_checkpoint_path())
-    argv = [{"CORRUPT": str(corrupt), "MISSING": str(tmp_path / "missing"), "SHIPPED": shipped}.get(a, a)
-            for a in argv]
+    badtypes = tmp_path / "badtypes.json"  # an evaluate results.json whose fields have the wrong types
+    badtypes.write_text(json.dumps({"returns": 5, "seed": "x", "integrator": ["euler"], "episodes": 3}))
+    if "BADENV" in argv:  # the shipped agent whose metadata's env block is not a dict
+        shutil.copytree(shipped, tmp_path / "badenv", ignore=shutil.ignore_patterns("lyapunov"))
+        meta = json.loads((tmp_path / "badenv" / "metadata.json").read_text())
+        (tmp_path / "badenv" / "metadata.json").write_text(json.dumps({**meta, "env": 5}))
+    argv = [{"CORRUPT": str(corrupt), "MISSING": str(tmp_path / "missing"), "SHIPPED": shipped,
+             "BADTYPES": str(badtypes), "BADENV": str(tmp_path / "badenv")}.get(a, a) for a in argv]
     out = tmp_path / "out"
     _refused(capsys, command, ["--out", str(out), *argv], message)
     assert not out.exists(), "nothing is written for bad input"

@@ -123,3 +123,21 @@ def test_cli_exports_a_saved_agent_and_rejects_bad_input(tmp_path, capsys):
     recorded = np.load(out / "recorded.npz")
     assert recorded["input_obs"].shape == (2, *CFG.model.obs_shape) and recorded["jax_action"].shape == (2, 1)
     assert "stablehlo" in capsys.readouterr().out
+
+
+def test_an_exported_controller_runs_the_closed_loop_beside_jax(tmp_path, capsys):
+    """``--closed-loop-episodes``: the exported step drives the real env through verdict episodes (the shipped
+    policy and its V); the StableHLO artifact is the program JAX runs, so its actions never part from JAX's and
+    every per-episode verdict and return is the same."""
+    out = tmp_path / "loop"
+    export_cli.main(["--out", str(out), "--controller", "policy", "--steps", "2", "--formats", "stablehlo",
+                     "--closed-loop-episodes", "1", "--verdict", "tiny", "--no-progress"])
+    loop = json.loads((out / "results.json").read_text())["closed_loop"]
+    assert loop["episodes"] == 1 and loop["verdict"]["hold_steps"] == 10
+    row = loop["formats"]["stablehlo"]
+    assert row["ok"] and row["verdict_differs"] == 0 and row["never_part"] == 1
+    assert row["return_mean"] == loop["jax"]["return_mean"] > 0 and row["return_relative_difference"] == 0.0
+    assert "closed loop, 1 fresh verdict episodes" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="--planner needs --controller plan"):
+        export_cli.main(["--out", str(tmp_path / "bad"), "--planner", "light"])
+    assert not (tmp_path / "bad").exists()

@@ -13,6 +13,7 @@ from compact_jax import checkpoint
 from compact_jax.pruning import COUPLING, compact, find_groups
 from compact_jax.search.closed_loop import told_closed_loop_fn, told_example_inputs
 from compact_jax.search.cmaes import SearchConfig, run_cmaes
+from compact_jax.search.cache import TraceCache
 from compact_jax.search.compacted import load_pruned_agent
 from compact_jax.search.objective import Objective
 from compact_jax.search.problem import controller_sparsity, load_problem, searched_groups
@@ -128,6 +129,15 @@ def test_search_resumes_exactly_and_refuses_bad_checkpoints(groups, tmp_path):
     with pytest.raises(ValueError, match="non-finite CMA-ES state"):
         run_cmaes(evaluate, space, objective, SearchConfig(population=8, generations=6), 3, c0,
                   checkpoint_dir=resumed_dir, resume=True, progress=False)
+    bad_best = tmp_path / "d"  # a finite CMA state, but a saved best solution holding a NaN
+    run_cmaes(evaluate, space, objective, SearchConfig(population=8, generations=2), 3, c0, checkpoint_dir=bad_best,
+              progress=False)
+    meta = json.loads((bad_best / CHECKPOINT_DIR / checkpoint.METADATA).read_text())
+    meta["history"]["best"]["x"][0] = float("nan")
+    (bad_best / CHECKPOINT_DIR / checkpoint.METADATA).write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"non-finite solution \(best\)"):
+        run_cmaes(evaluate, space, objective, SearchConfig(population=8, generations=3), 3, c0,
+                  checkpoint_dir=bad_best, resume=True, progress=False)
     (saved / checkpoint.METADATA).write_bytes(b"\x00garbage")
     with pytest.raises(ValueError, match="corrupt"):
         run_cmaes(evaluate, space, objective, SearchConfig(population=8, generations=6), 3, c0,
@@ -155,10 +165,14 @@ def test_a_search_stops_at_its_time_budget_and_resumes_to_the_uninterrupted_resu
                   checkpoint_dir=tmp_path, resume=True, progress=False)
 
 
+class Killed(BaseException):
+    """A kill -9 stand-in: nothing catches it."""
+
+
 @pytest.mark.slow
-def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys):
-    """One tiny run of Experiment II through its CLI in two chunks (the first stopped by its time budget after one
-    generation, the second resumed), with the deployment rounding on (the candidates' conv channels rounded up to
+def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys, monkeypatch):
+    """One tiny run of Experiment II through its CLI in chunks (the first stopped by its time budget after one
+    generation, the second killed after three verdict batches of the selection, the third resumed), with the deployment rounding on (the candidates' conv channels rounded up to
     multiples of 8 before selection), and the saved pruned agent evaluated by experiments.evaluate."""
     out = tmp_path / "boundary"
     argv = ["--out", str(out), "--preset", "tiny", "--select-episodes", "2", "--verify-episodes", "2", "--sweep",
@@ -167,7 +181,26 @@ def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys):
     chunk = stability_boundary.main([*argv, "--time-budget", "1e-9"])
     assert chunk["complete"] is False and chunk["generations_done"] == 1 and chunk["generations"] == 2
     assert sorted(p.name for p in out.iterdir()) == ["search"]  # only the checkpoint
+    with pytest.raises(SystemExit, match=r"other settings \(\['seed'\]\)"):  # refused before any work
+        stability_boundary.main([*argv, "--resume", "--seed", "1"])
+    real_get = TraceCache.get
+
+    def killed_after_three(self, key, compute):
+        out = real_get(self, key, compute)
+        if self.misses == 3:
+            raise Killed
+        return out
+
+    monkeypatch.setattr(TraceCache, "get", killed_after_three)
+    with pytest.raises(Killed):  # a kill in the middle of the work after the search
+        stability_boundary.main([*argv, "--resume"])
+    monkeypatch.undo()
+    assert len(list((out / "search" / "verdicts").glob("*.npz"))) == 3 and not (out / "results.json").exists()
+    capsys.readouterr()
     result = stability_boundary.main([*argv, "--resume"])
+    printed = capsys.readouterr().out
+    assert "resumed: 3 finished verdict batches read back" in printed
+    assert not (out / "search" / "verdicts").exists()  # done: the batches are in the results
     written = json.loads((out / "results.json").read_text())
     assert written == json.loads(json.dumps(result))  # written once, complete
     assert written["experiment"] == "stability_boundary" and written["found"]
@@ -189,7 +222,7 @@ def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys):
     assert not written["checkpoint"].startswith("/")  # the shipped agent, relative to the working directory
     for name in ("search_progress.png", "lyapunov_dense_vs_pruned.png", "uniform_sweep.png"):
         assert (out / name).stat().st_size > 0
-    assert "found (feasible in the search and stable on the selection episodes): yes" in capsys.readouterr().out
+    assert "found (feasible in the search and stable on the selection episodes): yes" in printed
 
     searched = written["round_kept"]["search_coefficients"]  # the picked candidate as the search found it
     probe = written["backed_off"] and not any(f["stable"] for f in written["fallbacks"])  # alpha * pick, alpha < 1

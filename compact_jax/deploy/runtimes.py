@@ -19,13 +19,18 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import os
 import re
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import jax
 import numpy as np
 
 from compact_jax.deploy.prng import explicit_threefry
+from compact_jax.io import display_path
+from compact_jax.tdmpc.checkpoint import default_checkpoint_path, load_agent
+from compact_jax.tdmpc.model import abstract_params, count_params
 
 RUNTIMES = ("jax", "onnxruntime", "iree")
 ONNX_OPSET = 26  # BitCast (bits → float in jax.random's uniform sampler) exists from opset 26
@@ -249,3 +254,33 @@ def missing_runtimes(names: Sequence[str]) -> list[str]:
             except ImportError:
                 missing.append(package)
     return missing
+
+
+# -- what a deployment report names ------------------------------------------------------------------------------
+def load_controller_model(model: str | os.PathLike | None):
+    """``(cfg, params, info)`` of the agent checkpoint at ``model`` (dense or pruned; default: the shipped agent).
+
+    ``info``: ``{"model", "params", "dense_params", "sparsity"}``; sparsity is removed parameters over the dense
+    architecture's (COM-PACT's definition).
+    """
+    path = default_checkpoint_path() if model is None else Path(model)
+    cfg, params = load_agent(path)
+    dense_params = count_params(abstract_params(cfg.model.with_widths({})))
+    n = count_params(params)
+    info = {"model": display_path(path), "params": n, "dense_params": dense_params,
+            "sparsity": 1.0 - n / dense_params}
+    return cfg, params, info
+
+
+def package_versions(packages=("jax", "jaxlib", "jax2onnx", "onnxruntime", "iree-base-compiler",
+                                "iree-base-runtime", "torch")) -> dict[str, str | None]:
+    """The installed version of each package (``None`` when absent), for results files."""
+    from importlib import metadata
+
+    out = {}
+    for pkg in packages:
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out

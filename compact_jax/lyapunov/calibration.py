@@ -17,7 +17,7 @@ import numpy as np
 
 from compact_jax.envs.rollout import feedback
 from compact_jax.envs.scripted import ScriptedController
-from compact_jax.lyapunov.closed_loop import _v_features, encode, kicked_episode, population_kicked_v, verdict_starts
+from compact_jax.lyapunov.closed_loop import v_features, encode, kicked_episode, population_kicked_v, verdict_starts
 from compact_jax.lyapunov.metrics import StabilityCriteria, calibrate_criteria
 from compact_jax.lyapunov.model import LyapunovConfig, lyapunov_value
 from compact_jax.lyapunov.verdict import VerdictConfig, episode_verdict, rate
@@ -52,7 +52,7 @@ def verdict_traces(params, v_variables, keys, *, env, cfg, lyap_cfg: LyapunovCon
 
 def _scripted_traces(params, v_variables, starts, kicks, act_keys, *, env, cfg, lyap_cfg, verdict, progress):
     act = feedback(ScriptedController(env.config))
-    features = _v_features(params, v_variables, cfg, lyap_cfg)
+    features = v_features(params, v_variables, cfg, lyap_cfg)
     kick_step, length = verdict.kick_step(env.episode_length), verdict.length(env.episode_length)
     run = jax.jit(jax.vmap(lambda s, k, key: kicked_episode(env, act, (), features, s, kick_step, k, key, length)))
     stacked, reward, invalid = run(starts, kicks, act_keys)
@@ -70,29 +70,40 @@ def still_pole_v(env, params, v_variables, cfg, lyap_cfg, deadzone_deg: float) -
     return np.asarray(lyapunov_value(lyap_cfg, v_variables, encode(cfg.model, params, obs)))
 
 
-def calibrate_verdict(params, v_variables, keys, v_hanging: float, *, env, cfg, lyap_cfg, controller: str,
+def calibrate_verdict(params, v_variables, keys, v_hanging: float, *, env, cfg, lyap_cfg, controllers: tuple[str, ...],
                       verdict: VerdictConfig, quantile: float, deadzone_deg: float, hold: int = 20,
                       progress=None) -> tuple[StabilityCriteria, dict[str, Any], dict[str, np.ndarray]]:
-    """Criteria from the dense loop's verdict episodes on ``keys``; returns them, what was measured (with the full
-    verdict's false rejections on the same episodes) and the traces (row 0)."""
-    tr = {k: x[0] for k, x in verdict_traces(params, v_variables, keys, env=env, cfg=cfg, lyap_cfg=lyap_cfg,
-                                              controller=controller, verdict=verdict, progress=progress).items()}
+    """Criteria from the dense loops' verdict episodes on ``keys`` (each of ``controllers`` runs them: one band and
+    one rise tolerance for every loop the verdict judges; the planner retries a failed swing-up, which the policy
+    rarely does); returns them, what was measured (the full verdict's false rejections on the same episodes, in all
+    and per controller) and the traces of the first controller."""
+    runs = {c: {k: x[0] for k, x in verdict_traces(params, v_variables, keys, env=env, cfg=cfg, lyap_cfg=lyap_cfg,
+                                                   controller=c, verdict=verdict, progress=progress).items()}
+            for c in controllers}
+    tr = {k: np.concatenate([runs[c][k] for c in controllers]) for k in runs[controllers[0]]}
     kick = verdict.kick_step(env.episode_length)
     v_still = still_pole_v(env, params, v_variables, cfg, lyap_cfg, deadzone_deg)
     criteria, info = calibrate_criteria(tr["v"][:, :kick + 1], tr["angle"][:, :kick + 1], v_still, v_hanging,
                                         hold=hold, quantile=quantile)
-    per_episode = episode_verdict(tr["v"], tr["angle"], tr["velocity"], tr["reward"], tr["invalid"], criteria,
-                                  verdict, env.episode_length)
-    settled = per_episode["settled"]
+    judged = {c: episode_verdict(r["v"], r["angle"], r["velocity"], r["reward"], r["invalid"], criteria, verdict,
+                                 env.episode_length) for c, r in runs.items()}
     info.update({
+        "controllers": list(controllers),
         "verdict": verdict.to_dict(),
         "still_pole_angles_deg": deadzone_deg,
-        "full_verdict": {"certified": rate(int(per_episode["certified"].sum()), settled.size),
-                         "settled": rate(int(settled.sum()), settled.size),
-                         "false_rejections": int(np.sum(settled & ~per_episode["certified"])),
-                         "false_certificates": int(np.sum(per_episode["certified"] & ~settled)),
-                         "return_mean": float(per_episode["return"].mean()),
-                         "local_radius_quantiles": dict(zip(("50", "90", "99", "max"), np.percentile(
-                             np.minimum(per_episode["local_radius"], 99.0), [50, 90, 99, 100]).round(4).tolist()))},
+        "full_verdict": _full_verdict({k: np.concatenate([judged[c][k] for c in controllers])
+                                       for k in ("certified", "settled", "return", "local_radius")}),
+        "by_controller": {c: _full_verdict(j) for c, j in judged.items()},
     })
-    return criteria, info, tr
+    return criteria, info, runs[controllers[0]]
+
+
+def _full_verdict(per_episode: dict[str, np.ndarray]) -> dict[str, Any]:
+    settled, certified = per_episode["settled"], per_episode["certified"]
+    return {"certified": rate(int(certified.sum()), settled.size),
+            "settled": rate(int(settled.sum()), settled.size),
+            "false_rejections": int(np.sum(settled & ~certified)),
+            "false_certificates": int(np.sum(certified & ~settled)),
+            "return_mean": float(per_episode["return"].mean()),
+            "local_radius_quantiles": dict(zip(("50", "90", "99", "max"), np.percentile(
+                np.minimum(per_episode["local_radius"], 99.0), [50, 90, 99, 100]).round(4).tolist()))}

@@ -6,7 +6,7 @@ encoded by the dense **reference** encoder and scored by the Lyapunov function V
 so every controller, pruned or not, is judged in the same coordinates. Only V, the hinge angle and the reward come
 back per step (a ``lax.scan`` carries the pixels), so a population of controllers × episodes × steps stays small.
 
-Controllers (``make_controller``, ``compact_jax.tdmpc.rollout.CONTROLLERS``):
+Controllers (``make_controller``, ``compact_jax.tdmpc.controller.CONTROLLERS``):
 
 - ``"policy"``: TD-MPC's policy alone, ``a = tanh(μ_π(h(obs)))`` — cheap; what the population search uses;
 - ``"plan"``: the full MPPI planner (``compact_jax.tdmpc.planner.plan``), warm-started within each episode —
@@ -38,8 +38,7 @@ from compact_jax.envs.rollout import Controller, episode
 from compact_jax.lyapunov.model import LyapunovConfig, lyapunov_value
 from compact_jax.tdmpc.config import ModelConfig, TDMPCConfig
 from compact_jax.tdmpc.model import TOLD
-from compact_jax.tdmpc.planner import init_planner_state, plan, policy_action
-from compact_jax.tdmpc.rollout import CONTROLLERS
+from compact_jax.tdmpc.controller import controller_kind
 
 
 
@@ -126,24 +125,17 @@ def make_controller(ctrl_params, cfg: TDMPCConfig, controller: str, policy_fn: P
 
 
 def _make_controller(ctrl_params, cfg: TDMPCConfig, controller: str, policy_fn: PolicyFn | None):
-    if controller == "policy":
+    kind = controller_kind(controller)
+    if policy_fn is None:
+        return kind.make_act(ctrl_params, cfg)
+    if kind.plans:
+        raise ValueError(f"policy_fn replaces the policy network of the 'policy' controller only, not {controller!r}")
 
-        def act_policy(carry, state, key):
-            del key
-            if policy_fn is None:
-                return policy_action(ctrl_params, state.obs, cfg), carry
-            return policy_fn(ctrl_params, state.obs), carry
+    def act_policy(carry, state, key):
+        del key
+        return policy_fn(ctrl_params, state.obs), carry
 
-        return act_policy, ()
-    if policy_fn is not None:
-        raise ValueError(f"policy_fn replaces the policy of the 'policy' controller only, not of {controller!r}")
-    if controller == "plan":
-
-        def act_plan(carry, state, key):
-            return plan(ctrl_params, state.obs, carry, key, cfg)
-
-        return act_plan, init_planner_state(cfg)
-    raise ValueError(f"unknown controller {controller!r}; choose one of {CONTROLLERS}")
+    return act_policy, ()
 
 
 def trace_episode(
@@ -170,7 +162,7 @@ def trace_episode(
     return stacked, trace["reward"]
 
 
-def _v_features(ref_params, v_variables, cfg: TDMPCConfig, lyap_cfg: LyapunovConfig):
+def v_features(ref_params, v_variables, cfg: TDMPCConfig, lyap_cfg: LyapunovConfig):
     def features(state):
         z = encode(cfg.model, ref_params, state.obs)
         return {"v": lyapunov_value(lyap_cfg, v_variables, z), "angle": state.info["angle"],
@@ -182,7 +174,7 @@ def _v_features(ref_params, v_variables, cfg: TDMPCConfig, lyap_cfg: LyapunovCon
 def _closed_loop_v(ref_params, ctrl_params, v_variables, keys, perturbation, *, env, cfg, lyap_cfg, controller,
                    length, policy_fn):
     act, carry = make_controller(ctrl_params, cfg, controller, policy_fn, perturbation)
-    features = _v_features(ref_params, v_variables, cfg, lyap_cfg)
+    features = v_features(ref_params, v_variables, cfg, lyap_cfg)
 
     def one(key):
         k_reset, k_act = jax.random.split(key)
@@ -307,7 +299,7 @@ def verdict_starts(keys: jax.Array, kick: float) -> tuple[jax.Array, jax.Array, 
 def _tdmpc_kicked(ref_params, ctrl_params, v_variables, starts, kick_steps, kicks, keys, perturbation, *, env, cfg,
                   lyap_cfg, controller, length, policy_fn):
     act, carry = make_controller(ctrl_params, cfg, controller, policy_fn, perturbation)
-    features = _v_features(ref_params, v_variables, cfg, lyap_cfg)
+    features = v_features(ref_params, v_variables, cfg, lyap_cfg)
 
     def one(start, kick_step, kick, key):
         stacked, reward, invalid = kicked_episode(env, act, carry, features, start, kick_step, kick, key, length)

@@ -25,7 +25,7 @@ from compact_jax.envs.scripted import ScriptedController
 from compact_jax.lyapunov.closed_loop import encode, make_controller, trace_episode
 from compact_jax.lyapunov.train import LyapunovData, cost_to_go
 from compact_jax.tdmpc.config import ModelConfig, TDMPCConfig
-from compact_jax.tdmpc.rollout import CONTROLLERS
+from compact_jax.tdmpc.controller import CONTROLLERS
 
 DATA_CONTROLLERS = (*CONTROLLERS, "scripted")
 

@@ -27,6 +27,7 @@ variables (retraining).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from functools import partial
 from typing import Any
 
@@ -37,7 +38,7 @@ import optax
 from flax import struct
 from tqdm.auto import tqdm
 
-from compact_jax.lyapunov.model import CONSTANTS, LyapunovConfig, LyapunovNet, init_lyapunov
+from compact_jax.lyapunov.model import CONSTANTS, LyapunovConfig, LyapunovNet, init_lyapunov, lyapunov_value
 
 
 @dataclasses.dataclass(frozen=True)
@@ -262,3 +263,33 @@ def fit_lyapunov(
             bar.update(size)
             bar.set_postfix(loss=f"{row['loss']:.4f}", failed=f"{row['decrease_failed']:.3f}")
     return {"params": state.params, CONSTANTS: consts}, log
+
+
+def counterexample_rounds(data: LyapunovData, variables: dict, z_star: jax.Array, key: jax.Array,
+                          lyap_cfg: LyapunovConfig, tcfg: LyapunovTrainConfig, rcfg: LyapunovTrainConfig,
+                          fresh: Callable[[int], LyapunovData], rounds: int, boost: float,
+                          on_round: Callable[[int], None] | None = None
+                          ) -> tuple[LyapunovData, dict, list[dict[str, float]], list[dict[str, Any]]]:
+    """Counterexample-guided refits (CEGIS): each round adds ``fresh(r)`` — newly collected, labelled episodes of
+    the same loop — to ``data``, up-weights every step where V fails to decrease by the margin
+    (``counterexample_weights``, ``boost``) and continues the fit from ``variables`` with ``rcfg`` (the PRNG key
+    of round ``r`` is ``fold_in(key, r + 1)``). ``on_round(r)`` is called before each collection (progress).
+    Returns the grown data, the variables, the log of the refits and one summary row per round."""
+    log, summary = [], []
+    for r in range(rounds):
+        if on_round is not None:
+            on_round(r)
+        new = fresh(r)
+        data = LyapunovData.concatenate([data, new])
+        v = lyapunov_value(lyap_cfg, variables, data.z)
+        failed = np.asarray(data.decrease & (data.cost > 0) & (decrease_excess(v, data.cost, tcfg.margin) > 0))
+        n_fresh = int(np.shape(new.z)[0])
+        data = data.replace(weight=counterexample_weights(v, data, tcfg.margin, boost))
+        variables, more = fit_lyapunov(data, z_star, jax.random.fold_in(key, r + 1), lyap_cfg, rcfg, progress=False,
+                                       init=variables)
+        log += more
+        summary.append({"round": r + 1, "fresh_episodes": n_fresh,
+                        "fresh_counterexample_steps": int(failed[-n_fresh:].sum()),
+                        "fresh_decrease_steps": int(np.asarray(new.decrease & (new.cost > 0)).sum()),
+                        "counterexample_steps_all_data": int(failed.sum()), "final_loss": more[-1]})
+    return data, variables, log, summary

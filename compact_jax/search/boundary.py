@@ -24,6 +24,7 @@ import numpy as np
 from compact_jax.lyapunov.closed_loop import population_kicked_v, verdict_starts
 from compact_jax.lyapunov.verdict import VerdictConfig, margin, margin_kicks
 from compact_jax.pruning import sparsity
+from compact_jax.search.cache import cached
 from compact_jax.search.problem import Problem, episode_keys
 from compact_jax.search.select import Verification, finite_params, verify
 
@@ -72,10 +73,12 @@ def measure_margins(problem: Problem, cs, seed: int, verdict: VerdictConfig, con
     task = s.env.episode_length
     starts, _, keys = verdict_starts(episode_keys(seed, MARGIN_STREAM, int(kicks.shape[0])), verdict.kick)
     kick = verdict.kick_step(task)
-    tr = population_kicked_v(problem.params, both, problem.v_variables, starts, jnp.full(kicks.shape, kick, jnp.int32),
-                             kicks, keys, env=s.env, cfg=s.cfg, lyap_cfg=s.lyap_cfg, controller=s.controller,
-                             length=verdict.length(task))
-    angle, ok = np.asarray(tr.angle)[..., kick:], finite_params(both)
+    tr = cached(problem.trace_cache, problem.batch_key("margin", both, starts, kicks, keys, verdict.to_dict()),
+                lambda: {"angle": population_kicked_v(problem.params, both, problem.v_variables, starts,
+                                                      jnp.full(kicks.shape, kick, jnp.int32), kicks, keys, env=s.env,
+                                                      cfg=s.cfg, lyap_cfg=s.lyap_cfg, controller=s.controller,
+                                                      length=verdict.length(task)).angle})
+    angle, ok = tr["angle"][..., kick:], finite_params(both)
     return [margin(np.asarray(kicks), angle[i], s.criteria.hold, ok[i]) for i in range(angle.shape[0])]
 
 

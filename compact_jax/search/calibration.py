@@ -24,6 +24,7 @@ from compact_jax.search.closed_loop import told_closed_loop_fn
 from compact_jax.tdmpc.config import TDMPCConfig
 from compact_jax.tdmpc.model import TOLD
 from compact_jax.tdmpc.planner import policy_action
+from compact_jax.tdmpc.controller import controller_kind
 
 CALIBRATION_STREAM = 3  # episode-key stream of the calibration episodes (0-2: search, selection, verification)
 
@@ -57,18 +58,16 @@ def calibration_keys(seed: int, episodes: int) -> jax.Array:
 def calibration_function(cfg: TDMPCConfig, controller: str):
     """``(fn(params, *inputs), inputs_from(obs, action))``: the function of the controller ``controller`` to calibrate."""
     model = TOLD(cfg.model)
-    if controller == "policy":
+    if not controller_kind(controller).plans:  # the policy network alone
         return (lambda p, obs: model.apply(p, model.apply(p, obs, method="encode"), method="pi"),
                 lambda obs, action: (obs,))
-    if controller == "plan":
-        fn = told_closed_loop_fn(model)
+    fn = told_closed_loop_fn(model)
 
-        def inputs(obs, action):  # the next two executed actions, (horizon, B, A) as fn wants, samples on axis 0
-            nxt = jnp.concatenate([action[1:], action[-1:]])
-            return obs, jnp.stack([action, nxt], axis=1)
+    def inputs(obs, action):  # the next two executed actions, (horizon, B, A) as fn wants, samples on axis 0
+        nxt = jnp.concatenate([action[1:], action[-1:]])
+        return obs, jnp.stack([action, nxt], axis=1)
 
-        return (lambda p, obs, actions: fn(p, obs, jnp.swapaxes(actions, 0, 1))), inputs
-    raise ValueError(f"unknown controller {controller!r}; choose 'policy' or 'plan'")
+    return (lambda p, obs, actions: fn(p, obs, jnp.swapaxes(actions, 0, 1))), inputs
 
 
 def calibrate_agent(params, groups: GroupSet, cfg: TDMPCConfig, env: PendulumSwingup, controller: str, seed: int,

@@ -42,8 +42,8 @@ from compact_jax.search.compacted import compacted_agent
 from compact_jax.tdmpc.checkpoint import load_training, read_training_metadata, save_training
 from compact_jax.tdmpc.config import TDMPCConfig
 from compact_jax.tdmpc.model import TOLD
+from compact_jax.tdmpc.controller import CONTROLLERS, controller_kind
 
-CONTROLLERS = ("policy", "plan")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,7 +113,7 @@ def _told_outputs(cfg: TDMPCConfig, params, obs, actions, controller: str) -> di
     model = TOLD(cfg.model)
     z = model.apply(params, obs, method="encode")
     out = {"latent": z, "pi": model.apply(params, z, method="pi")}
-    if controller == "plan":
+    if controller_kind(controller).plans:
         z_next, r = model.apply(params, z, actions, method="next")
         q1, q2 = model.apply(params, z, actions, method="Q")
         out.update(next=z_next, reward=r, q1=q1, q2=q2)
@@ -133,7 +133,7 @@ def distillation_loss(student_params, teacher_params, obs, actions, *, student_c
     terms = {"action": jnp.mean((student["pi"] - teacher["pi"]) ** 2)}
     if student["latent"].shape == teacher["latent"].shape:
         terms["latent"] = normalised("latent")
-    if controller == "plan":
+    if controller_kind(controller).plans:
         terms.update({name: normalised(name) for name in ("next", "reward", "q1", "q2")
                       if student[name].shape == teacher[name].shape})
     weights = {"action": 1.0, "latent": latent_weight}
@@ -152,7 +152,7 @@ def train_step(state: FinetuneState, teacher_params, key: jax.Array, *, student_
     idx = jax.random.randint(k_idx, (config.batch_size,), 0, jnp.maximum(state.size, 1))
     obs = state.obs[idx]
     actions = None
-    if controller == "plan":
+    if controller_kind(controller).plans:
         model = TOLD(teacher_cfg.model)
         teacher_a = model.apply(teacher_params, model.apply(teacher_params, obs, method="encode"), method="pi")
         uniform = jax.random.uniform(k_act, teacher_a.shape, minval=-1.0, maxval=1.0)

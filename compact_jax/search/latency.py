@@ -26,6 +26,7 @@ from compact_jax.search.compacted import compacted_agent
 from compact_jax.search.evaluate import Evaluator
 from compact_jax.tdmpc.config import TDMPCConfig
 from compact_jax.tdmpc.controller import controller_step, key_sequence
+from compact_jax.tdmpc.controller import controller_kind
 
 
 def load_latency_model(path: str | os.PathLike, controller: str, groups: GroupSet | None = None) -> LatencyModel:
@@ -88,7 +89,7 @@ def latency_check(cfg: TDMPCConfig, params, groups: GroupSet, c, controller: str
     latency over the model's dense latency, and ``meets_budget_at_profile_speed`` judges the measured p50 divided by
     it, i.e. at the speed the latency model was profiled at."""
     small_cfg, small = compacted_agent(cfg, params, groups, c)
-    reps = reps or (10 if controller == "plan" else 200)
+    reps = reps or controller_kind(controller).latency_reps
     measured = measured_latency_ms(small_cfg, small, controller, reps)
     dense = measured_latency_ms(cfg, params, controller, reps)
     predicted = float(model.predict(groups, np.asarray(c, np.float32)))

@@ -18,6 +18,7 @@ from typing import Any
 from compact_jax.search.problem import Problem
 from compact_jax.tdmpc.checkpoint import read_agent_info
 from compact_jax.tdmpc.config import PlannerConfig, TDMPCConfig
+from compact_jax.tdmpc.controller import controller_kind
 
 PLANNERS = ("full", "light")  # the agent's own planner, PlannerConfig.light()
 
@@ -45,6 +46,6 @@ def planner_entry(problem: Problem, name: str) -> dict[str, Any]:
     """How ``problem`` judges a controller, for ``results.json``: the controller and, for ``plan``, the planner's
     name and settings."""
     controller = problem.setup.controller
-    if controller != "plan":
+    if not controller_kind(controller).plans:
         return {"controller": controller}
     return {"controller": controller, "planner": name, "settings": dataclasses.asdict(problem.cfg.planner)}

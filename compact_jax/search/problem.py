@@ -11,6 +11,7 @@ component, and all component groups are searched.
 from __future__ import annotations
 
 import dataclasses
+import fnmatch
 import math
 import os
 import time
@@ -25,10 +26,12 @@ from compact_jax.envs.pendulum import PendulumSwingup
 from compact_jax.lyapunov.io import load_criteria, load_lyapunov, lyapunov_path
 from compact_jax.lyapunov.metrics import StabilityCriteria
 from compact_jax.lyapunov.model import LyapunovConfig
-from compact_jax.pruning import (COMPONENT, Calibration, Compensation, GroupSet, compacted_shapes, compensate,
+from compact_jax.pruning import (COMPONENT, Calibration, Compensation, GroupSet, coefficients_for_sparsity,
+                                 compacted_shapes, compensate,
                                  find_groups, prepare, rank)
 from compact_jax.pruning.compensation import DEFAULT_RIDGE
 from compact_jax.pruning.importance import DATA_METHODS
+from compact_jax.search.cache import TraceCache
 from compact_jax.search.calibration import CALIBRATION_STREAM, calibrate_agent
 from compact_jax.search.closed_loop import told_closed_loop_fn, told_example_inputs
 from compact_jax.search.evaluate import EvaluationSetup, evaluate_coefficients, population
@@ -36,10 +39,8 @@ from compact_jax.search.space import SearchSpace
 from compact_jax.tdmpc.checkpoint import agent_env, default_checkpoint_path, load_agent
 from compact_jax.tdmpc.config import PlannerConfig, TDMPCConfig
 from compact_jax.tdmpc.model import TOLD
-from compact_jax.tdmpc.rollout import CONTROLLERS
+from compact_jax.tdmpc.controller import CONTROLLERS, controller_kind
 
-# the components each controller (compact_jax.tdmpc.rollout.CONTROLLERS) reads
-CONTROLLER_COMPONENTS = {"policy": ("encoder", "pi"), "plan": ("encoder", "dynamics", "reward", "pi", "q1", "q2")}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,7 +49,8 @@ class Problem:
     candidate is pruned: the ``compensation`` of the layers that read removed units (``None``: none) and the
     ``base`` params pruned (``None``: the dense ``params``; a pruned, fine-tuned agent at the dense shapes to prune
     it further). ``calibration``: the moments the compensation and the importance were computed from (``None`` if
-    neither needed data); ``pruning_info``: how (importance, compensation, calibration episodes, timings)."""
+    neither needed data); ``pruning_info``: how (importance, compensation, calibration episodes, timings);
+    ``trace_cache``: where the verdict batches after the search are kept (``search.cache``; ``None``: nowhere)."""
 
     cfg: TDMPCConfig
     params: Any
@@ -60,6 +62,7 @@ class Problem:
     base: Any = None
     calibration: Calibration | None = None
     pruning_info: dict | None = None
+    trace_cache: TraceCache | None = None
 
     @property
     def groups(self) -> GroupSet:
@@ -76,6 +79,14 @@ class Problem:
     def pruned(self, cs):
         """The controllers pruned with each row of ``cs`` (compensated, at the dense shapes; leading axis P)."""
         return population(np.asarray(cs, np.float32), self.base_params, self.compensation, self.groups)
+
+    def batch_key(self, kind: str, population, *inputs) -> tuple:
+        """What a batch of verdict episodes of ``population`` (params with a leading axis, dense row included)
+        depends on, for ``trace_cache``: the controllers themselves, V, the controller kind and its planner, the
+        criteria, the env and ``inputs`` (keys, settings)."""
+        s = self.setup
+        return (kind, population, self.v_variables, s.controller, s.cfg, s.lyap_cfg, s.criteria.to_dict(),
+                repr(s.env.config), s.env.episode_length, *inputs)
 
     def compensated(self, c):
         """The base params with the consumers of what ``c`` removes refit, unmasked (what ``compact`` slices)."""
@@ -94,9 +105,9 @@ class Layout:
 
 def searched_groups(groups: GroupSet, controller: str) -> list[str]:
     """Names of the component-specific groups whose components ``controller`` reads."""
-    if controller not in CONTROLLER_COMPONENTS:
+    if controller not in CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r}; choose one of {CONTROLLERS}")
-    used = set(CONTROLLER_COMPONENTS[controller])
+    used = set(controller_kind(controller).components)
     return [g.name for g in groups if g.kind == COMPONENT and set(g.components) <= used]
 
 
@@ -183,7 +194,7 @@ def component_params(groups: GroupSet, components, c=None) -> int:
 
 def controller_sparsity(groups: GroupSet, c, controller: str) -> tuple[int, float]:
     """``(parameters ``controller`` reads, the fraction of them ``c`` removes)``."""
-    comps = CONTROLLER_COMPONENTS[controller]
+    comps = controller_kind(controller).components
     total = component_params(groups, comps)
     return total, 1.0 - component_params(groups, comps, np.asarray(c, np.float32)) / total
 
@@ -211,3 +222,26 @@ def certified_starts(problem: Problem, seed: int, stream: int, episodes: int, ca
                          f"episodes, fewer than the {episodes} asked for; raise the candidates")
     info = {"candidates": candidates, "certified": int(stable.sum()), "dense_stable_fraction": float(stable.mean())}
     return keys[jnp.asarray(chosen)], info
+
+
+def uniform_coefficients(problem: Problem | Layout, target: float, names: list[str] | None = None) -> np.ndarray:
+    """Full coefficients: the smallest uniform coefficient of the groups ``names`` (default: the searched ones)
+    reaching sparsity ``target``, the other groups 0 (ValueError if it can't)."""
+    names = list(problem.space.names) if names is None else names
+    c = coefficients_for_sparsity(target, problem.groups, which=names)
+    if c.max() > problem.space.max_coefficient:
+        raise ValueError(f"sparsity {100 * target:.1f} % needs a coefficient {c.max():.3f} on the groups {names}, "
+                         f"above --max-coefficient {problem.space.max_coefficient}")
+    return c
+
+
+def matching_groups(problem: Problem | Layout, patterns: list[str] | None, flag: str) -> list[str]:
+    """The searched groups whose names match any of the shell ``patterns`` (all of them for ``None``);
+    ``ValueError`` naming ``flag`` if none does."""
+    names = list(problem.space.names)
+    if patterns is None:
+        return names
+    chosen = [n for n in names if any(fnmatch.fnmatchcase(n, p) for p in patterns)]
+    if not chosen:
+        raise ValueError(f"{flag} {' '.join(patterns)} match none of the searched groups {names}")
+    return chosen

@@ -28,6 +28,7 @@ import numpy as np
 from compact_jax.lyapunov.calibration import verdict_traces
 from compact_jax.lyapunov.verdict import VerdictConfig, episode_verdict, rate, stable_at_risk, summary
 from compact_jax.pruning import removed_params, round_kept_units, sparsity
+from compact_jax.search.cache import cached
 from compact_jax.search.cmaes import SearchConfig
 from compact_jax.search.evaluate import evaluate_population
 from compact_jax.search.objective import TARGET, Objective
@@ -127,8 +128,10 @@ def verdict_judge(problem: Problem, cs, keys, controllers=None, verdict: Verdict
     pruned = problem.pruned(np.stack([np.asarray(ci, np.float32) for ci in cs])) if controllers is None else controllers
     both = jax.tree.map(lambda d, p: jnp.concatenate([d[None], p]), problem.params, pruned)
     setup = problem.setup
-    tr = verdict_traces(problem.params, problem.v_variables, keys, env=setup.env, cfg=setup.cfg,
-                        lyap_cfg=setup.lyap_cfg, controller=setup.controller, verdict=verdict, population=both)
+    tr = cached(problem.trace_cache, problem.batch_key("verdict", both, keys, verdict.to_dict()),
+                lambda: verdict_traces(problem.params, problem.v_variables, keys, env=setup.env, cfg=setup.cfg,
+                                       lyap_cfg=setup.lyap_cfg, controller=setup.controller, verdict=verdict,
+                                       population=both))
     per_episode = episode_verdict(tr["v"], tr["angle"], tr["velocity"], tr["reward"], tr["invalid"],
                                   setup.criteria, verdict, setup.env.episode_length, finite_params(both))
     return VerdictJudgement(per_episode, tr["v"], tr["angle"])

@@ -208,6 +208,22 @@ def require_checkpoint(directory: str | Path) -> Path:
     return path
 
 
+def check_resumable(directory: str | Path, expected: dict) -> None:
+    """Before any work: the checkpoint in ``directory`` is there, readable, and was written with the settings in
+    ``expected`` (a part of the settings, those known from the flags alone; ``load_search`` checks them all)."""
+    path = require_checkpoint(directory)
+    metadata = checkpoint.read_metadata(path, SEARCH_FORMAT, FORMAT_VERSION, "search checkpoint")
+    history = metadata.get("history")
+    if not isinstance(history, dict) or not isinstance(history.get("settings"), dict):
+        raise ValueError(f"--resume: the search checkpoint {str(path)!r} is corrupt: no settings in its metadata")
+    found = comparable(history["settings"])
+    want = comparable({**{k: found.get(k) for k in found if k not in expected}, **expected})
+    diff = sorted(k for k in expected if found.get(k) != want.get(k))
+    if diff:
+        raise ValueError(f"--resume: the checkpoint in {str(directory)!r} was written with other settings ({diff}); "
+                         "resume with the flags it was started with, or start again with another --out")
+
+
 def comparable(settings: dict) -> dict:
     """Settings a resumed search must share: all but the number of generations (a search may be extended); a
     search saved before ``SearchConfig.blocks`` existed evaluated one block."""
@@ -234,6 +250,11 @@ def load_search(directory: str | Path, settings: dict, cma_template) -> SearchSt
         state = SearchState.from_history(history, cma)
     except ValueError as e:
         raise ValueError(f"{where} is corrupt: {e}") from e
+    for name, cand in [("best", state.best), ("best_feasible", state.best_feasible),
+                       *((f"candidate {i}", c) for i, c in enumerate(state.candidates))]:
+        if cand is not None and not (np.all(np.isfinite(np.asarray(cand.x, np.float64)))
+                                     and np.all(np.isfinite(np.asarray(cand.c, np.float64)))):
+            raise ValueError(f"{where} holds a non-finite solution ({name}); start again with another --out")
     found = state.settings
     if comparable(found) != comparable(settings):
         diff = sorted(k for k in set(found) | set(settings) if comparable(found).get(k) != comparable(settings).get(k))

@@ -88,7 +88,10 @@ def read_agent_info(path: str | os.PathLike | None = None) -> dict[str, Any]:
 def checkpoint_integrator(metadata: dict[str, Any]) -> str:
     """The env integrator a checkpoint's agent was trained on; checkpoints written before the choice existed
     were all trained on RK4."""
-    return metadata.get("env", {}).get("integrator", "rk4")
+    env = metadata.get("env", {})
+    if not isinstance(env, dict) or not isinstance(env.get("integrator", "rk4"), str):
+        raise ValueError(f"corrupt checkpoint metadata: its env block must be a dict naming the integrator, got {env!r}")
+    return env.get("integrator", "rk4")
 
 
 def agent_env(path: str | os.PathLike | None = None) -> PendulumSwingup:

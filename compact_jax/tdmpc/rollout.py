@@ -1,7 +1,7 @@
 """TD-MPC's controllers in the shared closed-loop rollout (``compact_jax.envs.rollout.episode``).
 
 Controllers follow ``envs.rollout``'s contract, ``act(carry, state, key) -> (action, carry)`` for one environment:
-``plan_act`` carries the planner's ``PlannerState``, ``policy_act`` and ``random_act`` carry nothing.
+``controller.plan_act`` carries the planner's ``PlannerState``, ``controller.policy_act`` and ``random_act`` carry nothing.
 ``agent_episodes`` runs whole episodes of one of them in parallel environments (vmapped over start keys) as one
 jitted ``lax.scan``, and keeps what the replay buffer needs.
 """
@@ -15,12 +15,7 @@ from flax import struct
 
 from compact_jax.envs.rollout import episode
 from compact_jax.tdmpc.config import TDMPCConfig
-from compact_jax.tdmpc.planner import init_planner_state, plan, policy_action
-
-# How a TD-MPC agent acts — the one list of controller names every layer and CLI uses ("controller", never "mode"):
-# "policy" is the policy network alone, tanh(μ_π(h(obs))); "plan" is the MPPI planner (Hansen et al. 2022, Alg. 1).
-CONTROLLERS = ("policy", "plan")
-
+from compact_jax.tdmpc.controller import controller_kind
 
 @struct.dataclass
 class Episodes:
@@ -34,24 +29,6 @@ class Episodes:
     returns: jax.Array
 
 
-def plan_act(params, cfg: TDMPCConfig, *, horizon: int | None = None, min_std=None, explore=False):
-    """MPPI (``planner.plan``); the carry is the ``PlannerState`` (start from ``init_planner_state(cfg)``)."""
-
-    def act(carry, state, key):
-        return plan(params, state.obs, carry, key, cfg, horizon=horizon, min_std=min_std, explore=explore)
-
-    return act
-
-
-def policy_act(params, cfg: TDMPCConfig):
-    """The policy network alone, ``tanh(π(h(obs)))``."""
-
-    def act(carry, state, key):
-        return policy_action(params, state.obs, cfg), carry
-
-    return act
-
-
 def random_act(action_dim: int):
     """Uniform random actions in [-1, 1] (TD-MPC's seed steps)."""
 
@@ -63,14 +40,11 @@ def random_act(action_dim: int):
 
 def agent_controller(params, cfg: TDMPCConfig, controller: str, *, min_std=None, explore=False,
                      horizon: int | None = None):
-    """``(act, initial carry)`` of the agent as ``controller``: ``"plan"``, ``"policy"`` or ``"random"``."""
-    if controller == "plan":
-        return plan_act(params, cfg, horizon=horizon, min_std=min_std, explore=explore), init_planner_state(cfg)
-    if controller == "policy":
-        return policy_act(params, cfg), ()
+    """``(act, initial carry)`` of the agent as ``controller``: a registered kind (``controller.CONTROLLERS``) or
+    ``"random"``."""
     if controller == "random":
         return random_act(cfg.model.action_dim), ()
-    raise ValueError(f"unknown controller {controller!r}; choose one of {(*CONTROLLERS, 'random')}")
+    return controller_kind(controller).make_act(params, cfg, horizon=horizon, min_std=min_std, explore=explore)
 
 
 def _record(state, action):
