@@ -18,8 +18,9 @@ that many; ``scaling`` compares each row with ``blocks = 1`` at the same populat
 ``--matmul bfloat16`` times the planner with bfloat16 matrix products (``PlannerConfig.matmul``). It is kept only
 where it changes no verdict: ``--verdict-check K`` runs a fixed set of controllers (dense, and uniform pruning of
 the planner-only groups — dynamics, reward, Q — at 5, 10 and 20 % of TOLD) on K fresh episodes with every
-``--matmul`` and reports whether each episode's stability verdict (V-certified, and settled by angle) is the same as
-with float32 (``verdict_check.keeps_verdicts``). Writes ``search_throughput_<platform>[_<controller>].json``.
+``--matmul`` and reports whether each episode's V verdict is the same as with float32
+(``verdict_check.keeps_verdicts``; use >= 64 episodes), the angle flags (settled at the last step) apart: on an
+already-unstable controller they are chaos, not precision. Writes ``search_throughput_<platform>[_<controller>].json``.
 """
 
 from __future__ import annotations
@@ -110,11 +111,15 @@ def verdict_check(problems: dict[str, Problem], episodes: int, seed: int) -> dic
     verdicts = {m: {k: np.asarray(raw["per_episode"][k]).astype(bool).tolist() for k in ("stable", "angle_settled")}
                 for m, raw in runs.items()}
     returns = {m: np.asarray(raw["aggregate"]["return_mean"]).round(1).tolist() for m, raw in runs.items()}
-    agree = {m: verdicts[m] == verdicts["float32"] for m in problems}
+    # The decision is V's verdict (what the search judges by); the angle flags are reported apart: on controllers
+    # that are already unstable, where the pole happens to be at the last step is chaos, not precision.
+    agree = {m: verdicts[m]["stable"] == verdicts["float32"]["stable"] for m in problems}
+    angle_flags = {m: int(np.sum(np.asarray(verdicts[m]["angle_settled"])
+                                 != np.asarray(verdicts["float32"]["angle_settled"]))) for m in problems}
     return {"episodes": episodes, "seed_stream": VERIFICATION_STREAM, "groups": names,
             "controllers": ["dense"] + [f"uniform {100 * s:g} %" for s in VERDICT_SPARSITIES],
             "verdicts": verdicts, "return_mean": returns, "agrees_with_float32": agree,
-            "keeps_verdicts": all(agree.values())}
+            "angle_flags_differ": angle_flags, "keeps_verdicts": all(agree.values())}
 
 
 def run(args):
@@ -168,7 +173,8 @@ def run(args):
               f"{r['controller_episodes_per_min']:>11,.1f} {r['achieved_flops'] / 1e9:>9,.1f} {frac:>8}")
     if check is not None:
         print(f"verdict check ({check['episodes']} episodes of {', '.join(check['controllers'])}): "
-              + ", ".join(f"{m} {'agrees' if a else 'DIFFERS'}" for m, a in check["agrees_with_float32"].items())
+              + ", ".join(f"{m} V verdicts {'agree' if a else 'DIFFER'} (angle flags differ on "
+                          f"{check['angle_flags_differ'][m]})" for m, a in check["agrees_with_float32"].items())
               + f" -> {'keep' if check['keeps_verdicts'] else 'do not use'} the reduced precision")
     print(f"wrote {path}")
     return result

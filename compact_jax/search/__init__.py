@@ -11,8 +11,11 @@ Layers, each importing only the ones above it:
 - ``problem``: the dense agent, its V, the groups and the V-certified starts, loaded together;
 - ``state``: the search's state (CMA-ES + history) as typed dataclasses, saved and loaded as one checkpoint;
 - ``cmaes``: the evosax CMA-ES loop, resumable exactly;
+- ``cache``: the verdict batches after the search, on disk under the digest of their inputs (resumable);
 - ``select``: after the search, pure steps — candidates, selection and verification on fresh episodes — and the
-  numbers of a finished experiment.
+  numbers of a finished experiment;
+- ``boundary``: fallbacks, the bisection back-off toward the dense loop, the boundary curve and the margins;
+- ``experiment``: Experiments I and II composed (``run_experiment``: search, select, verify, back off, save).
 
-An experiment CLI composes them (``experiments.coefficient_search.run_experiment``) and writes its outputs once.
+The experiment CLIs (``experiments.coefficient_search``) turn flags into its ``Settings`` and write the outputs once.
 """
