@@ -41,7 +41,7 @@ from compact_jax.search.planners import agent_planner, planner_config, planner_e
 from compact_jax.search.problem import Problem, certified_starts, with_base
 from compact_jax.search.select import (SELECTION_STREAM, Selection, Verification, search_candidates, search_result,
                                        select_candidate, verify)
-from compact_jax.search.state import SearchState
+from compact_jax.search.state import CHECKPOINT_DIR, SearchState
 from compact_jax.tdmpc.controller import controller_kind
 
 CANDIDATE_FACTOR = 4  # candidate starts per certified search episode
@@ -189,7 +189,7 @@ def search_round(s: Settings, problem: Problem, objective: Objective, config: Se
     round_to = rounder(s, problem)
     if round_to is not None:  # search over what is deployed: fitness, a target band and latency see rounded widths
         evaluate = deployed(evaluate, round_to)
-    resume = s.resume and (here / "search" / "checkpoint").is_dir()
+    resume = s.resume and (here / "search" / CHECKPOINT_DIR).is_dir()
     # The controller and its planner settings belong to the search: a resumed search must judge as it began.
     settings = {"pruning": s.pruning(index), "searched_with": planner_entry(problem, s.planner)}
     search = run_cmaes(evaluate, problem.space, objective, config, s.seed, c0, checkpoint_dir=here / "search",
