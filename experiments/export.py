@@ -250,7 +250,8 @@ def closed_loop_parity(step, artifacts: dict, env, args) -> dict:
     criteria, verdict = load_criteria(meta), from_preset(VerdictConfig, args.verdict)
     keys = jax.random.split(jax.random.fold_in(jax.random.key(args.seed), CLOSED_LOOP_STREAM),
                             args.closed_loop_episodes)
-    starts, kicks, act_keys = (np.asarray(x) if i < 2 else x for i, x in enumerate(verdict_starts(keys, verdict.kick)))
+    starts, kicks, act_keys = verdict_starts(keys, verdict.kick)
+    starts, kicks = np.asarray(starts), np.asarray(kicks)
     runner = EpisodeRunner(env, v_features(ref, v_variables, ref_cfg, lyap_cfg))
     runs = {"jax": load_runtime("jax", step.fn),
             **{fmt: load_runtime(FORMAT_RUNTIMES[fmt], artifacts[fmt]) for fmt in FORMAT_RUNTIMES if fmt in artifacts}}

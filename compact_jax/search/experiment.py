@@ -28,7 +28,7 @@ import numpy as np
 from compact_jax.io import Unfinished, display_path
 from compact_jax.lyapunov.verdict import VerdictConfig
 from compact_jax.pruning import PruningPlan, module_widths, round_kept_units
-from compact_jax.pruning.compensation import compensation_error
+from compact_jax.pruning.compensation import DEFAULT_RIDGE, compensation_error
 from compact_jax.search.boundary import CurvePoint, back_off, boundary_curve, with_margins
 from compact_jax.search.cache import TraceCache
 from compact_jax.search.cmaes import SearchConfig, run_cmaes
@@ -59,7 +59,7 @@ class Settings:
     verify_planner: str = "full"
     importance: str = "obs"
     compensation: str = "lstsq"
-    ridge: float = 1e-3
+    ridge: float = DEFAULT_RIDGE
     calibration_episodes: int = 32
     select_episodes: int = 30
     verify_episodes: int = 100
