@@ -40,7 +40,6 @@ from __future__ import annotations
 import argparse
 import fnmatch
 import os
-import platform
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,12 +51,14 @@ jax.config.update("jax_cpu_enable_async_dispatch", False)
 import numpy as np  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
-from benchmarks.timing import cpu_info, machine_info as host_info, percentiles, time_calls  # noqa: E402
+from benchmarks.plan_breakdown import fixed_costs, plan_parts  # noqa: E402
+from benchmarks.timing import cpu_machine_info as machine_info, matmul_floor, percentiles  # noqa: E402
 from compact_jax.deploy.runtimes import (  # noqa: E402
     UnsupportedOpError,
     compile_iree,
     export_onnx,
     export_stablehlo,
+    load_controller_model,
     load_runtime,
     missing_runtimes,
 )
@@ -77,10 +78,9 @@ from compact_jax.tdmpc.checkpoint import load_agent  # noqa: E402
 from compact_jax.tdmpc.controller import CONTROLLERS, controller_kind, controller_step, key_sequence  # noqa: E402
 from compact_jax.tdmpc.model import TOLD, count_params  # noqa: E402
 from experiments import cli  # noqa: E402
-from compact_jax.deploy.runtimes import load_controller_model, package_versions  # noqa: E402
 
 RUNTIMES = ("jax", "onnxruntime", "iree", "torch")
-BANDS_HZ = (10, 100, 1000)
+BANDS_HZ = (10, 50, 100, 1000)  # control rates: the bands of Fig. 1 and the rate table
 
 # Embedded CPUs for the projection: cores, clock (GHz), peak fp32 FLOP/cycle/core (REFERENCE.md; Cortex-M7: one
 # single-precision fused multiply-add per cycle, FPv5-SP), and the published part the figures are for.
@@ -173,12 +173,45 @@ def build_variants(args) -> tuple[list[Variant], object, object]:
             label = f"uniform {target:g}%" + (f", widths x{rounded}" if rounded else "")
             variants.append(Variant(label, "compacted", small_cfg, small, s, f"sweep {target:g}%", rounded,
                                     {"widths": dict(small_cfg.model.widths)}))
+    variants += candidate_variants(args, cfg, params, groups, dense_params)
     for path in args.models:
         m_cfg, m_params, info = load_controller_model(path)
         model = "dense" if info["sparsity"] == 0 else "compacted"
         variants.append(Variant(Path(path).parent.name + "/" + Path(path).name, model, m_cfg, m_params,
                                 info["sparsity"], cli.display_path(path), None, {"widths": dict(m_cfg.model.widths)}))
     return variants, cfg, groups
+
+
+def candidate_variants(args, cfg, params, groups, dense_params: int) -> list[Variant]:
+    """The search candidates of ``--candidates`` (a coefficient search's ``search/history.json``) nearest each
+    ``--candidate-sparsities``, compacted from the dense agent without compensation (a latency does not depend on
+    the weights), each also with the kept units of ``--round-groups`` rounded *up* to ``--round-kept`` (what a
+    search with that rounding would verify and save: it removes nothing the candidate did not)."""
+    if not args.candidates:
+        return []
+    import json
+
+    history = json.loads(Path(args.candidates).read_text())
+    found = [c for c in history.get("candidates", []) if len(c.get("c", ())) == len(groups)]
+    if not found:
+        raise ValueError(f"--candidates: {args.candidates} holds no search candidate for these {len(groups)} "
+                         "groups (a search/history.json of a search of this agent)")
+    rounded = tuple(g.name for g in groups if g.kind == COMPONENT
+                    and any(fnmatch.fnmatchcase(g.name, p) for p in args.round_groups))
+    out, source = [], cli.display_path(args.candidates)
+    for target in args.candidate_sparsities:
+        cand = min(found, key=lambda c: abs(100 * c["sparsity"] - target))
+        c = np.asarray(cand["c"], np.float32)
+        cs = [(None, c)] + ([(args.round_kept, round_kept_units(groups, c, args.round_kept, rounded))]
+                            if args.round_kept and rounded else [])
+        for multiple, coeffs in cs:
+            small_cfg, small = compacted_agent(cfg, params, groups, coeffs)
+            s = 1.0 - count_params(small) / dense_params
+            label = f"candidate {100 * cand['sparsity']:.0f}%" + (f", widths x{multiple}" if multiple else "")
+            out.append(Variant(label, "compacted", small_cfg, small, s,
+                               f"{source} generation {cand['generation']} (search candidate, not verified)", multiple,
+                               {"widths": dict(small_cfg.model.widths)}))
+    return out
 
 
 def step_flops(cfg, params, controller: str, inputs: list[np.ndarray]) -> int:
@@ -234,31 +267,15 @@ def interleaved(callers: list, reps: int, warmup: int, desc: str) -> list[list[f
     return times
 
 
-def matmul_floor(threads: int, size: int = 2048, reps: int = 10) -> dict[str, float]:
-    """GFLOP/s of a ``size``³ fp32 matmul in XLA (and PyTorch where installed) on ``threads`` threads."""
-    import jax.numpy as jnp
-
-    flops = 2 * size**3
-    out = {}
-    x = jnp.ones((size, size), jnp.float32)
-    mm = jax.jit(lambda a, b: a @ b)
-    out["jax"] = flops / min(time_calls(lambda: mm(x, x).block_until_ready(), reps, 1)) / 1e9
-    try:
-        import torch
-    except ImportError:
-        return out
-    torch.set_num_threads(threads)
-    t = torch.ones(size, size)
-    out["torch"] = flops / min(time_calls(lambda: t @ t, reps, 1)) / 1e9
+def plan_breakdowns(variants: list[Variant], args) -> list[dict]:
+    """Per model, where its plan's time goes on JAX (``benchmarks.plan_breakdown.plan_parts``, milliseconds, and
+    ``fixed_costs``, fractions): why a pruned planner's speed-up falls short of its FLOP ratio — the encoder, the
+    per-iteration work and the element-wise work shrink less than the products, or not at all."""
+    out = []
+    for v in tqdm(variants, desc="plan breakdown", unit="model", leave=False):
+        parts = plan_parts(v.cfg, v.params, args.plan_reps, args.seed)
+        out.append({"label": v.label, "sparsity": v.sparsity, "parts_ms": parts, "fractions": fixed_costs(parts)})
     return out
-
-
-def machine_info(threads: int) -> dict:
-    cpu = cpu_info()
-    versions = package_versions()
-    return {**host_info(), "cpu": cpu["cpu"], "isa": cpu["isa"], "mhz": cpu["mhz"], "affinity": cpu["cores"],
-            "threads": threads, "jax_threads": "XLA default (every core this process may use)",
-            "xla_flags": os.environ.get("XLA_FLAGS", ""), "python": platform.python_version(), "versions": versions}
 
 
 def summarise(rows: list[dict], floor_gflops: float) -> tuple[list[dict], dict]:
@@ -271,9 +288,14 @@ def summarise(rows: list[dict], floor_gflops: float) -> tuple[list[dict], dict]:
         if r["model"] != "compacted" or d is None:
             continue
         speedup, flop_ratio = d["p50_ms"] / r["p50_ms"], d["flops"] / r["flops"]
-        speedups.append({"label": r["label"], "controller": r["controller"], "runtime": r["runtime"],
-                         "sparsity": r["sparsity"], "speedup_p50": speedup, "flop_ratio": flop_ratio,
-                         "speedup_over_flop_ratio": speedup / flop_ratio})
+        entry = {"label": r["label"], "controller": r["controller"], "runtime": r["runtime"],
+                 "sparsity": r["sparsity"], "speedup_p50": speedup, "flop_ratio": flop_ratio,
+                 "speedup_over_flop_ratio": speedup / flop_ratio}
+        t = dense.get((r["controller"], "torch"))
+        if t is not None:  # against TD-MPC's own dense controller in PyTorch eager (issue 25: >= 0.5 x the ratio)
+            entry.update({"speedup_over_torch_dense": t["p50_ms"] / r["p50_ms"],
+                          "over_torch_over_flop_ratio": t["p50_ms"] / r["p50_ms"] / flop_ratio})
+        speedups.append(entry)
     acceptance = {}
     for controller in ("plan", "policy"):
         j, t = dense.get((controller, "jax")), dense.get((controller, "torch"))
@@ -308,6 +330,28 @@ def projection(rows: list[dict]) -> list[dict]:
                         "efficiency": PROJECTION_EFFICIENCY,
                         "projected_ms": r["flops"] / (peak * PROJECTION_EFFICIENCY * 1e9) * 1e3,
                         "weights_mb": 4 * r["params"] / 1e6})
+    return out
+
+
+def fastest_rate(ms: float) -> int | None:
+    """The highest of ``BANDS_HZ`` whose control period ``ms`` fits in, or None (slower than the slowest)."""
+    met = [hz for hz in BANDS_HZ if ms <= 1e3 / hz]
+    return max(met) if met else None
+
+
+def control_rates(rows: list[dict], proj: list[dict]) -> list[dict]:
+    """Which controller meets which control rate: per (controller kind, model), the runtime with the lowest p99 on
+    this CPU (a rate must hold for nearly every step, so p99, not p50) and the highest rate of ``BANDS_HZ`` it fits;
+    beside it, per embedded target, the PROJECTED latency (``projection``) and its rate."""
+    out = []
+    for key in dict.fromkeys((r["controller"], r["label"]) for r in rows if r["runtime"] != "torch"):
+        measured = [r for r in rows if (r["controller"], r["label"]) == key and r["runtime"] != "torch"]
+        best = min(measured, key=lambda r: r["p99_ms"])
+        projected = {p["target"]: {"projected_ms": p["projected_ms"], "rate_hz": fastest_rate(p["projected_ms"])}
+                     for p in proj if (p["controller"], p["label"]) == key}
+        out.append({"controller": key[0], "label": key[1], "sparsity": best["sparsity"], "flops": best["flops"],
+                    "runtime": best["runtime"], "p50_ms": best["p50_ms"], "p99_ms": best["p99_ms"],
+                    "rate_hz": fastest_rate(best["p99_ms"]), "projected": projected})
     return out
 
 
@@ -361,7 +405,7 @@ def plot_fig1(path: Path, rows: list[dict], proj: list[dict]) -> None:
 
 
 def _bands(ax) -> None:
-    for hz, style in zip(BANDS_HZ, (":", "--", "-.")):
+    for hz, style in zip(BANDS_HZ, (":", "--", "-.", (0, (1, 3)))):
         ax.axhline(1e3 / hz, color="k", ls=style, lw=0.9)
         ax.annotate(f"{hz:g} Hz", (1.0, 1e3 / hz), xycoords=("axes fraction", "data"), ha="right", va="bottom",
                     fontsize=8)
@@ -373,6 +417,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--models", nargs="+", default=[],
                    help="saved controllers to time as well: agent checkpoint folders (e.g. OUT/pruned_model of "
                         "experiments.sparsity_target / stability_boundary)")
+    p.add_argument("--candidates", default=None, metavar="HISTORY",
+                   help="a coefficient search's search/history.json: also time its candidates nearest each "
+                        "--candidate-sparsities (compacted, not verified; e.g. a plan-mode search whose verification "
+                        "is still to come), each with its rounded twin")
+    p.add_argument("--candidate-sparsities", type=cli.finite_float, nargs="+", default=[50.0, 90.0],
+                   help="percent of TOLD: the candidates of --candidates to time (default 50 90)")
     p.add_argument("--sparsities", type=cli.finite_float, nargs="*", default=[20.0, 40.0],
                    help="sweep: target sparsities (percent of all parameters, component groups) to compact the "
                         "dense agent at")
@@ -499,6 +549,8 @@ def run(args) -> dict:
     for path in args.models:
         if not Path(path).exists():
             raise FileNotFoundError(f"--models: no TD-MPC checkpoint at {path}")
+    if args.candidates and not Path(args.candidates).is_file():
+        raise FileNotFoundError(f"--candidates: no search history at {args.candidates}")
     variants, cfg, groups = build_variants(args)
     out = cli.out_dir(args)
 
@@ -530,6 +582,7 @@ def run(args) -> dict:
                              "mean_ms": q["mean"], "n": q["n"], "xla_flags": os.environ.get("XLA_FLAGS", "")
                              if runtime == "jax" else None})
     floor_gflops = max(floor.values())
+    breakdown = plan_breakdowns(variants, args) if any(controller_kind(c).plans for c in args.controllers) else []
     speedups, acceptance = summarise(rows, floor_gflops)
     variant_rows = xla_variant_rows(args, out) if args.xla_flags_variants else []
     proj = projection(rows)
@@ -543,8 +596,10 @@ def run(args) -> dict:
         "rows": rows,
         "xla_flags_variant_rows": variant_rows,
         "speedups": speedups,
+        "plan_breakdown": breakdown,
         "acceptance": acceptance,
         "projection": proj,
+        "control_rates": control_rates(rows, proj),
         "projection_note": f"PROJECTION, not measured: FLOPs / (cores x GHz x peak FLOP/cycle x "
                            f"{PROJECTION_EFFICIENCY:.0%})",
     }
@@ -572,25 +627,44 @@ def print_tables(result: dict) -> None:
               f"{r['params']:>10,} {r['flops'] / 1e6:>10.1f} {r['p50_ms']:>9.3f} {r['p90_ms']:>9.3f} "
               f"{r['p99_ms']:>9.3f}")
     print(f"\n{'controller':<10} {'model':<28} {'runtime':<12} {'speed-up':>8} {'FLOP ratio':>10} "
-          f"{'speed-up / FLOP ratio (target >= 0.9)':>38}")
+          f"{'speed-up / FLOP ratio':>22} {'vs torch dense / ratio':>23}")
     for s in result["speedups"]:
+        vs_torch = s.get("over_torch_over_flop_ratio")
         print(f"{s['controller']:<10} {s['label']:<28} {s['runtime']:<12} {s['speedup_p50']:>7.2f}x "
-              f"{s['flop_ratio']:>9.2f}x {s['speedup_over_flop_ratio']:>38.2f}")
+              f"{s['flop_ratio']:>9.2f}x {s['speedup_over_flop_ratio']:>22.2f} "
+              f"{'-' if vs_torch is None else f'{vs_torch:.2f}':>23}")
     for controller, a in result["acceptance"].items():
         line = (f"\ndense {controller}: jax {a['jax_p50_ms']:.2f} ms = {a['jax_over_floor']:.2f}x the FLOP floor "
-                f"({a['floor_ms']:.2f} ms; target <= 1.5); best runtime {a['best_runtime']} {a['best_p50_ms']:.2f} ms "
+                f"({a['floor_ms']:.2f} ms; target <= 1.6); best runtime {a['best_runtime']} {a['best_p50_ms']:.2f} ms "
                 f"= {a['best_over_floor']:.2f}x")
         if "torch_p50_ms" in a:
             line += (f"; PyTorch eager {a['torch_p50_ms']:.2f} ms: jax/torch {a['jax_over_torch']:.2f}, "
-                     f"best/torch {a['best_over_torch']:.2f} (target <= 0.75)")
+                     f"best/torch {a['best_over_torch']:.2f} (target <= 1.0)")
         print(line)
     for r in result.get("xla_flags_variant_rows", []):
         print(f"XLA_FLAGS={r['xla_flags']!r}: {r['controller']} {r['label']} jax p50 {r['p50_ms']:.3f} ms")
+    if result.get("plan_breakdown"):
+        names = list(result["plan_breakdown"][0]["fractions"])
+        print("\nplan on jax, where the time goes (fractions of the plan): " + ", ".join(names))
+        for b in result["plan_breakdown"]:
+            print(f"  {b['label']:<28} plan {b['parts_ms']['plan']:>8.2f} ms  "
+                  + "  ".join(f"{b['fractions'][n]:.2f}" for n in names))
+    print("\ncontrol rate met (p99 within the period) on this CPU, and PROJECTED on embedded CPUs:")
+    print(f"{'controller':<10} {'model':<28} {'runtime':<12} {'p99 ms':>9} {'rate':>8} "
+          + " ".join(f"{t.split(' (')[0]:>22}" for t in TARGETS))
+    for c in result["control_rates"]:
+        rates = " ".join(f"{_hz(c['projected'].get(t, {}).get('rate_hz')):>22}" for t in TARGETS)
+        print(f"{c['controller']:<10} {c['label']:<28} {c['runtime']:<12} {c['p99_ms']:>9.3f} "
+              f"{_hz(c['rate_hz']):>8} {rates}")
     print(f"\n{result['projection_note']}")
     print(f"{'controller':<10} {'model':<28} " + " ".join(f"{t.split(' (')[0]:>22}" for t in TARGETS))
     for key in dict.fromkeys((p["controller"], p["label"]) for p in result["projection"]):
         vals = [p for p in result["projection"] if (p["controller"], p["label"]) == key]
         print(f"{key[0]:<10} {key[1]:<28} " + " ".join(f"{p['projected_ms']:>19.2f} ms" for p in vals))
+
+
+def _hz(rate: int | None) -> str:
+    return f"{rate:g} Hz" if rate else f"< {min(BANDS_HZ):g} Hz"
 
 
 if __name__ == "__main__":

@@ -3,18 +3,20 @@
     python -m benchmarks.plan_breakdown --out DIR [--widths 512 448 416 400 388 384 320] [--reps 20]
                                         [--checkpoint PATH]
 
-Issue 16 asks the dense planner (``tdmpc.planner.plan``, batch 1) for ≤ 0.75 × the latency of TD-MPC's PyTorch
-eager planner and ≤ 1.5 × the machine's FLOP floor. Nearly all of its FLOPs are the hidden products of the rolled-
-out MLPs, ``S × w × w`` for the ``S = num_samples + num_pi_trajs`` sequences, so this measures
+Issue 25 asks the dense planner (``tdmpc.planner.plan``, batch 1) for ≤ 1.0 × the latency of TD-MPC's PyTorch
+eager planner and ≤ 1.6 × the machine's FLOP floor (``benchmarks.latency`` measures both in one run), and a pruned
+planner for a speed-up that tracks its FLOP cut. Nearly all of the dense plan's FLOPs are the hidden products of
+the rolled-out MLPs, ``S × w × w`` for the ``S = num_samples + num_pi_trajs`` sequences, so this measures
 
 - ``gemm``: the best GFLOP/s of one ``S × w × w`` product for each ``--widths`` in XLA (20 chained products per
   call, so the dispatch is amortised) and in PyTorch (where installed), on the same threads;
 - ``parts``: the planner's pieces at the agent's widths, each jitted alone and run ``iterations`` times as MPPI
   runs them — the latent rollout (``horizon`` × (dynamics + reward)) of all sequences, the same rollout with only
-  its matrix products (no biases, no ELUs), the terminal value (π + Q1 + Q2) — and the whole ``plan`` (median
-  milliseconds per plan call);
+  its matrix products (no biases, no ELUs), the terminal value (π + Q1 + Q2), one encoder pass — and the whole
+  ``plan`` (fastest call, milliseconds); ``fixed_costs`` turns them into the fractions of the plan that shrink
+  with pruned MLP widths and those that do not (``benchmarks.latency`` reports them for every planner it times);
 - ``bound``: the plan's FLOPs at XLA's best product rate, i.e. its latency if everything else were free,
-  beside the targets (0.75 × PyTorch's plan, 1.5 × the floor; ``benchmarks.latency`` measures both in one run).
+  beside 1.6 × the floor.
 
 Writes ``OUT/results.json`` and prints a table.
 """
@@ -30,8 +32,7 @@ jax.config.update("jax_cpu_enable_async_dispatch", False)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks.latency import machine_info, matmul_floor  # noqa: E402
-from benchmarks.timing import time_calls  # noqa: E402
+from benchmarks.timing import cpu_machine_info as machine_info, matmul_floor, time_calls  # noqa: E402
 from compact_jax.io import atomic_write_json  # noqa: E402
 from compact_jax.tdmpc.checkpoint import load_agent  # noqa: E402
 from compact_jax.tdmpc.model import TOLD  # noqa: E402
@@ -118,13 +119,31 @@ def plan_parts(cfg, params, reps: int, seed: int) -> dict:
 
         return jax.jit(lambda: jax.lax.scan(body, jnp.zeros(()), None, length=iters)[0])
 
-    parts = {name: _median_ms(lambda f=repeated(fn): f().block_until_ready(), reps)
+    # fastest call of each piece (as the product rates): separately timed medians on a shared machine do not add
+    # up, and the breakdown is their differences
+    parts = {name: _best_ms(lambda f=repeated(fn): f().block_until_ready(), reps)
              for name, fn in (("rollout", rollout), ("rollout_products_only", products_only),
                               ("terminal_value", terminal))}
     obs = jnp.asarray(rng.integers(0, 256, cfg.model.obs_shape, dtype=np.uint8))
+    encode = jax.jit(lambda o: model.apply(params, o, method=TOLD.encode))
+    parts["encode"] = _best_ms(lambda: encode(obs).block_until_ready(), reps)
     state, key = init_planner_state(cfg), jax.random.key(seed)
-    parts["plan"] = _median_ms(lambda: plan(params, obs, state, key, cfg)[0].block_until_ready(), reps)
+    parts["plan"] = _best_ms(lambda: plan(params, obs, state, key, cfg)[0].block_until_ready(), reps)
     return parts
+
+
+def fixed_costs(parts: dict) -> dict:
+    """The plan's time split (fractions of ``plan``) into what shrinks with the pruned MLP widths and what does
+    not: ``rollout_products`` (the latent rollout's matrix products), ``rollout_elementwise`` (its biases and ELUs:
+    the rollout's time beyond its products), ``terminal_value`` (π, Q1, Q2 at the horizon), ``encoder`` (one pass
+    per step: the encoder's own widths) and ``per_iteration`` (the rest: sampling, the policy trajectories, top-k,
+    the weighted refit, the loops themselves)."""
+    plan_ms = parts["plan"]
+    rest = plan_ms - parts["rollout"] - parts["terminal_value"] - parts["encode"]
+    return {"rollout_products": parts["rollout_products_only"] / plan_ms,
+            "rollout_elementwise": (parts["rollout"] - parts["rollout_products_only"]) / plan_ms,
+            "terminal_value": parts["terminal_value"] / plan_ms, "encoder": parts["encode"] / plan_ms,
+            "per_iteration": rest / plan_ms}
 
 
 def build_parser():
@@ -158,7 +177,7 @@ def run(args) -> dict:
         "width": width, "gemm": gemm, "parts_ms": parts, "floor_gflops_by_framework": floor,
         "floor_gflops": max(floor.values()),
         "bound": {"plan_ms_at_xla_gemm_rate": bound_ms, "floor_ms": flops / max(floor.values()) / 1e6,
-                  "target_floor_ms": 1.5 * flops / max(floor.values()) / 1e6,
+                  "target_floor_ms": 1.6 * flops / max(floor.values()) / 1e6,
                   "non_product_ms": parts["plan"] - bound_ms},
     }
     path = atomic_write_json(cli.out_dir(args) / "results.json", result)
@@ -171,7 +190,7 @@ def run(args) -> dict:
         print(f"{name:<34} {ms:>8.1f}")
     b = result["bound"]
     print(f"plan FLOPs at XLA's {at_width['jax_gflops']:.0f} GFLOP/s: {b['plan_ms_at_xla_gemm_rate']:.1f} ms; "
-          f"1.5 x floor ({result['floor_gflops']:.0f} GFLOP/s): {b['target_floor_ms']:.1f} ms")
+          f"1.6 x floor ({result['floor_gflops']:.0f} GFLOP/s): {b['target_floor_ms']:.1f} ms")
     print(f"wrote {path}")
     return result
 

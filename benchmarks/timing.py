@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 # Published dense peaks (FLOP/s) of the GPUs we are lent: fp32 on CUDA cores, and the tensor cores' TF32 and
@@ -82,3 +83,32 @@ def percentiles(times_s, scale: float, qs: tuple[int, ...] = (50, 90)) -> dict[s
     """``{"p<q>": ..., "mean": ..., "n": ...}`` of the times ``times_s`` (seconds) multiplied by ``scale``."""
     t = np.asarray(times_s) * scale
     return {**{f"p{q}": float(np.percentile(t, q)) for q in qs}, "mean": float(t.mean()), "n": int(t.size)}
+
+
+def matmul_floor(threads: int, size: int = 2048, reps: int = 10) -> dict[str, float]:
+    """GFLOP/s of a ``size``³ fp32 matmul in XLA (and PyTorch where installed) on ``threads`` threads."""
+    flops = 2 * size**3
+    out = {}
+    x = jnp.ones((size, size), jnp.float32)
+    mm = jax.jit(lambda a, b: a @ b)
+    out["jax"] = flops / min(time_calls(lambda: mm(x, x).block_until_ready(), reps, 1)) / 1e9
+    try:
+        import torch
+    except ImportError:
+        return out
+    torch.set_num_threads(threads)
+    t = torch.ones(size, size)
+    out["torch"] = flops / min(time_calls(lambda: t @ t, reps, 1)) / 1e9
+    return out
+
+
+def cpu_machine_info(threads: int) -> dict:
+    """``machine_info`` plus the CPU, its ISA and clock, the threads a CPU benchmark ran on, XLA's flags and the
+    versions of every runtime."""
+    from compact_jax.deploy.runtimes import package_versions
+
+    cpu = cpu_info()
+    versions = package_versions()
+    return {**machine_info(), "cpu": cpu["cpu"], "isa": cpu["isa"], "mhz": cpu["mhz"], "affinity": cpu["cores"],
+            "threads": threads, "jax_threads": "XLA default (every core this process may use)",
+            "xla_flags": os.environ.get("XLA_FLAGS", ""), "python": platform.python_version(), "versions": versions}

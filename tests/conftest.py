@@ -1,26 +1,32 @@
-"""Session setup: one XLA compilation cache for the whole test session (per pytest-xdist worker).
+"""Session setup: one XLA compilation cache for the whole test session, shared by the pytest-xdist workers.
 
 Most of the suite's time is XLA compiling the closed loop (MJX physics, ``mjx.ray`` rendering, TOLD, V), and many
 tests compile the same program at the same shapes through their own ``jax.jit`` (a CLI, then the test re-deriving
-what it wrote). JAX's persistent cache, keyed by the compiled program, lets the second one load the first's
-executable. It lives in a temporary folder of this session (each xdist worker imports this file and has its own),
-so every session, CI's clean clone included, starts cold and nothing is left behind.
+what it wrote; both workers compiling the shipped agent's loop). JAX's persistent cache, keyed by the compiled
+program, lets the second one load the first's executable. It lives in a temporary folder of this session, made by
+the controlling process before the workers start (they inherit its path through the environment), so every
+session, CI's clean clone included, starts cold, and nothing is left behind. A partly written entry read by the
+other worker is a cache miss (JAX warns and compiles), never a wrong program.
 """
 
 from __future__ import annotations
 
+import os
 import shutil
 import tempfile
 
 import jax
 
-_CACHE_DIR = tempfile.mkdtemp(prefix="compact_jax_xla_cache_")
+_ENV = "COMPACT_JAX_TEST_XLA_CACHE"
 
 
 def pytest_configure(config):
-    jax.config.update("jax_compilation_cache_dir", _CACHE_DIR)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    if not hasattr(config, "workerinput"):  # the controller (or a run without xdist): make the session's cache
+        os.environ[_ENV] = tempfile.mkdtemp(prefix="compact_jax_xla_cache_")
+    jax.config.update("jax_compilation_cache_dir", os.environ[_ENV])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def pytest_unconfigure(config):
-    shutil.rmtree(_CACHE_DIR, ignore_errors=True)
+    if not hasattr(config, "workerinput"):
+        shutil.rmtree(os.environ.pop(_ENV, ""), ignore_errors=True)

@@ -30,6 +30,12 @@ def jreset(env):
     return jax.jit(env.reset)
 
 
+@pytest.fixture(scope="module")
+def jreset_to(env):
+    # jitted: run eagerly, reset_to (physics forward + ray-cast rendering) compiles op by op, ~20 s on 2 cores
+    return jax.jit(env.reset_to)
+
+
 def _energy(qpos, qvel):
     inertia = 0.25 + 0.4 * 0.05**2
     return 0.5 * inertia * qvel**2 + 9.81 * 0.5 * np.cos(qpos)
@@ -53,28 +59,28 @@ def test_energy_is_conserved_without_damping_or_torque_under_rk4():
     assert np.ptp(np.asarray(qpos)) > 0.5
 
 
-def test_torque_limit_holds(env, jstep):
+def test_torque_limit_holds(env, jstep, jreset_to):
     # A huge command is clipped to ±1 N·m: the same motion as a command of exactly 1.
-    state = env.reset_to(jnp.array(math.pi), jnp.array(0.0))
+    state = jreset_to(jnp.array(math.pi), jnp.array(0.0))
     big = jstep(state, jnp.array([50.0]))
     one = jstep(state, jnp.array([1.0]))
     np.testing.assert_allclose(big.data.qvel, one.data.qvel, rtol=0, atol=0)
     assert float(big.data.actuator_force[0]) == pytest.approx(1.0)
     # Held at 90°, gravity (4.9 N·m) beats the full torque: it falls.
-    s = env.reset_to(jnp.array(math.pi / 2), jnp.array(0.0))
+    s = jreset_to(jnp.array(math.pi / 2), jnp.array(0.0))
     for _ in range(3):
         s = jstep(s, jnp.array([-1.0]))
     assert float(s.info["angle"]) > math.pi / 2
 
 
-def test_reward_is_one_upright_and_zero_at_nine_degrees(env, jstep):
-    up = jstep(env.reset_to(jnp.array(0.0), jnp.array(0.0)), jnp.array([0.0]))
+def test_reward_is_one_upright_and_zero_at_nine_degrees(env, jstep, jreset_to):
+    up = jstep(jreset_to(jnp.array(0.0), jnp.array(0.0)), jnp.array([0.0]))
     # the upright rest state is an equilibrium: 8 of 8 physics steps are within 8°
     assert float(up.reward) == 8.0
     assert float(env.upright(jnp.deg2rad(7.9))) == 1.0
     assert float(env.upright(jnp.deg2rad(9.0))) == 0.0
     assert float(env.upright(jnp.deg2rad(-9.0))) == 0.0
-    down = jstep(env.reset_to(jnp.array(math.pi), jnp.array(0.0)), jnp.array([0.0]))
+    down = jstep(jreset_to(jnp.array(math.pi), jnp.array(0.0)), jnp.array([0.0]))
     assert float(down.reward) == 0.0
 
 
@@ -101,15 +107,15 @@ def test_rendering_follows_the_angle(env):
     np.testing.assert_array_equal(obs_up[..., :3], obs_up[..., 6:9])
 
 
-def test_consecutive_frames_differ_while_swinging(env, jstep):
-    state = env.reset_to(jnp.array(1.0), jnp.array(0.0))
+def test_consecutive_frames_differ_while_swinging(env, jstep, jreset_to):
+    state = jreset_to(jnp.array(1.0), jnp.array(0.0))
     for _ in range(3):
         state = jstep(state, jnp.array([0.0]))
     obs = np.asarray(state.obs)
     assert np.any(obs[..., 0:3] != obs[..., 3:6])
     assert np.any(obs[..., 3:6] != obs[..., 6:9])
     # the newest frame is the render of the current pose
-    np.testing.assert_array_equal(obs[..., 6:9], np.asarray(env.render(state.data)))
+    np.testing.assert_array_equal(obs[..., 6:9], np.asarray(jax.jit(env.render)(state.data)))
 
 
 def test_batched_reset_and_step_shapes(env):
@@ -144,7 +150,7 @@ def test_wrong_action_shape_is_a_clear_error(env, jreset):
 
 
 def test_nan_action_flags_done_without_poisoning_the_batch(env, jstep):
-    states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(1), 3))
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), 3))
     actions = jnp.array([[0.5], [jnp.nan], [-0.5]])
     out = jax.jit(jax.vmap(env.step))(states, actions)
     assert out.done.tolist() == [0.0, 1.0, 0.0]

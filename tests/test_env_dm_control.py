@@ -102,7 +102,7 @@ def test_dm_control_backend_sees_what_our_env_shows(env):
     """envs.dmc: dm_control's physics behind our env's interface, pixels from our renderer on dm_control's state."""
     backend = DmControlSwingup(env)
     torques = np.random.default_rng(1).uniform(-1.0, 1.0, 12).astype(np.float32)
-    ours, theirs = env.reset_to(jnp.float32(0.1), jnp.zeros(())), backend.reset_to(np.float32(0.1))
+    ours, theirs = jax.jit(env.reset_to)(jnp.float32(0.1), jnp.zeros(())), backend.reset_to(np.float32(0.1))
     step = jax.jit(env.step)
     rewards = []
     for u in torques:

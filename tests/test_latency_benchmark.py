@@ -71,7 +71,44 @@ def test_plan_breakdown_on_a_tiny_agent(tmp_path):
     width = cfg.model.width("dynamics/Dense_1")
     assert [g["width"] for g in result["gemm"]] == sorted({8, width}, reverse=True)
     assert all(g["jax_gflops"] > 0 for g in result["gemm"])
-    assert set(result["parts_ms"]) == {"rollout", "rollout_products_only", "terminal_value", "plan"}
+    assert set(result["parts_ms"]) == {"rollout", "rollout_products_only", "terminal_value", "encode", "plan"}
     assert result["plan_flops"] == plan_flops(cfg)
     rate = next(g["jax_gflops"] for g in result["gemm"] if g["width"] == width)
     assert result["bound"]["plan_ms_at_xla_gemm_rate"] == pytest.approx(plan_flops(cfg) / rate / 1e6)
+
+
+def test_planner_candidates_rates_and_breakdown_on_a_tiny_agent(tmp_path):
+    """The planner rows: a search's candidates (nearest the asked sparsity, compacted, with a rounded-up twin whose
+    widths are multiples), where each plan's time goes, and the control rate each model meets (p99 within the
+    period), measured and projected."""
+    cfg = TDMPCConfig.tiny()
+    params = init_params(cfg.model, jax.random.key(0))
+    agent = save_agent(tmp_path / "agent", cfg, params, integrator="euler")
+    groups = find_groups(told_closed_loop_fn(TOLD(cfg.model)), params, *told_example_inputs(cfg.model))
+    component = [g.kind == "component" for g in groups]
+    history = {"candidates": [{"generation": g, "sparsity": s, "c": [c if k else 0.0 for k in component]}
+                              for g, (s, c) in enumerate(((0.1, 0.1), (0.3, 0.35), (0.6, 0.7)))]}
+    (tmp_path / "history.json").write_text(json.dumps(history))
+    with pytest.raises(SystemExit, match="no search history at"):
+        latency.main(["--out", str(tmp_path / "bad"), "--checkpoint", str(agent), "--candidates",
+                      str(tmp_path / "missing.json")])
+    out = tmp_path / "lat"
+    result = latency.main(["--out", str(out), "--checkpoint", str(agent), "--sparsities", "20", "--round-kept", "4",
+                           "--plan-reps", "2", "--controllers", "plan", "--runtimes", "jax",
+                           "--candidates", str(tmp_path / "history.json"), "--candidate-sparsities", "32"])
+    labels = [r["label"] for r in result["rows"]]
+    assert labels == ["dense", "uniform 20%", "uniform 20%, widths x4", "candidate 30%", "candidate 30%, widths x4"]
+    cand, twin = (next(r for r in result["rows"] if r["label"] == lab) for lab in labels[3:])
+    assert "not verified" in cand["source"] and twin["kept_rounded_to"] == 4
+    assert twin["params"] >= cand["params"]  # rounding up only brings units back
+    hidden = {k: w for k, w in twin["widths"].items() if not k.startswith("encoder/Dense")}
+    assert all(w % 4 == 0 or w == cfg.model.width(k) for k, w in hidden.items()), hidden
+    assert [b["label"] for b in result["plan_breakdown"]] == labels
+    for b in result["plan_breakdown"]:
+        assert set(b["fractions"]) == {"rollout_products", "rollout_elementwise", "terminal_value", "encoder",
+                                       "per_iteration"} and b["parts_ms"]["plan"] > 0
+    assert [c["label"] for c in result["control_rates"]] == labels
+    for c in result["control_rates"]:
+        fits = [hz for hz in latency.BANDS_HZ if c["p99_ms"] <= 1e3 / hz]
+        assert c["rate_hz"] == (max(fits) if fits else None)
+        assert set(c["projected"]) == set(latency.TARGETS)

@@ -70,8 +70,8 @@ def test_population_traces_are_per_controller_and_use_the_reference_encoder(setu
 def test_policy_controller_follows_the_policy_and_the_planner_runs(setup):
     env, ref, v_variables, keys = setup
     act, carry = make_controller(ref, CFG, "policy")
-    state = env.reset(jax.random.key(5))
-    action, _ = act(carry, state, jax.random.key(6))
+    state = jax.jit(env.reset)(jax.random.key(5))  # jitted: eagerly, reset compiles op by op (~20 s)
+    action, _ = jax.jit(act)(carry, state, jax.random.key(6))
     np.testing.assert_allclose(np.asarray(action), np.asarray(policy_action(ref, state.obs, CFG)))
     planned = closed_loop_v(ref, ref, v_variables, keys[:1], env=env, cfg=CFG, lyap_cfg=LYAP, controller="plan",
                             length=2)

@@ -141,6 +141,7 @@ class PendulumSwingup:
         self._ray_dirs_cam = _pinhole_directions(cfg.image_size, cfg.camera_fovy_deg)
         self._palette = _palette(self._mj_model, cfg.background_rgb)
         self._geomgroup = tuple(int(g == _RENDER_GROUP) for g in range(mujoco.mjNGROUP))
+        self._render_state = None  # render_state's jitted function, made on first use
 
     # -- brax / Playground Env contract -------------------------------------------------------------------------
     @property
@@ -256,8 +257,11 @@ class PendulumSwingup:
         return pixels.reshape(s, s, 3)
 
     def render_state(self, angle: float, angular_velocity: float = 0.0) -> jax.Array:
-        """Convenience for analysis: the observation of a pendulum held at ``angle`` (frames all identical)."""
-        return self.reset_to(jnp.asarray(angle), jnp.asarray(angular_velocity)).obs
+        """Convenience for analysis: the observation of a pendulum held at ``angle`` (frames all identical).
+        Jitted once per env: run eagerly, the forward pass and the ray casting compile op by op (~20 s)."""
+        if self._render_state is None:
+            self._render_state = jax.jit(lambda a, w: self.reset_to(a, w).obs)
+        return self._render_state(jnp.asarray(angle, jnp.float32), jnp.asarray(angular_velocity, jnp.float32))
 
 
 def wrap_angle(angle: jax.Array) -> jax.Array:
