@@ -277,3 +277,22 @@ def test_every_flag_says_what_it_does(command):
     assert parser.description, command
     for action in parser._actions:
         assert action.help, (command, action.option_strings)
+
+
+def test_a_command_stopped_at_its_time_budget_prints_why_and_returns_its_state(tmp_path, capsys):
+    """``Unfinished`` (a search stopped between generations by --time-budget, checkpointed): the message on stdout,
+    the partial result returned, status 0, and nothing else written."""
+    from experiments import cli
+
+    def run(args):
+        (Path(args.out) / "search").mkdir(parents=True, exist_ok=True)  # what the stopped search leaves: its checkpoint only
+        raise cli.Unfinished("stopped at the time budget after 1 of 2 generations; continue with --resume",
+                             {"complete": False, "generations_done": 1, "generations": 2})
+
+    p = cli.parser("x", None)
+    cli.add_out(p, "the run")
+    out = tmp_path / "o"
+    result = cli.main(run, p, ["--out", str(out)])
+    assert result == {"complete": False, "generations_done": 1, "generations": 2}
+    assert "continue with --resume" in capsys.readouterr().out
+    assert sorted(q.name for q in out.iterdir()) == ["search"]

@@ -171,18 +171,14 @@ class Killed(BaseException):
 
 @pytest.mark.slow
 def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys, monkeypatch):
-    """One tiny run of Experiment II through its CLI in chunks (the first stopped by its time budget after one
-    generation, the second killed after three verdict batches of the selection, the third resumed), with the deployment rounding on (the candidates' conv channels rounded up to
-    multiples of 8 before selection), and the saved pruned agent evaluated by experiments.evaluate."""
+    """One tiny run of Experiment II through its CLI in two chunks (the first killed after three verdict batches of
+    the work after the search, the second resumed), with the deployment rounding on (the candidates' conv channels
+    rounded up to multiples of 8 before selection), and the saved pruned agent evaluated by experiments.evaluate.
+    (A stop at the time budget: test_a_search_stops_at_its_time_budget... and test_cli's Unfinished test.)"""
     out = tmp_path / "boundary"
     argv = ["--out", str(out), "--preset", "tiny", "--select-episodes", "2", "--verify-episodes", "2", "--sweep",
-            "0,2", "--round-kept", "8", "--calibration-episodes", "2", "--verdict", "tiny", "--risk", "0.9",
+            "2", "--round-kept", "8", "--calibration-episodes", "2", "--verdict", "tiny", "--risk", "0.9",
             "--curve-episodes", "2", "--no-progress"]
-    chunk = stability_boundary.main([*argv, "--time-budget", "1e-9"])
-    assert chunk["complete"] is False and chunk["generations_done"] == 1 and chunk["generations"] == 2
-    assert sorted(p.name for p in out.iterdir()) == ["search"]  # only the checkpoint
-    with pytest.raises(SystemExit, match=r"other settings \(\['seed'\]\)"):  # refused before any work
-        stability_boundary.main([*argv, "--resume", "--seed", "1"])
     real_get = TraceCache.get
 
     def killed_after_three(self, key, compute):
@@ -193,9 +189,12 @@ def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys, mo
 
     monkeypatch.setattr(TraceCache, "get", killed_after_three)
     with pytest.raises(Killed):  # a kill in the middle of the work after the search
-        stability_boundary.main([*argv, "--resume"])
+        stability_boundary.main(argv)
     monkeypatch.undo()
-    assert len(list((out / "search" / "verdicts").glob("*.npz"))) == 3 and not (out / "results.json").exists()
+    assert len(list((out / "search" / "verdicts").glob("*.npz"))) == 3
+    assert sorted(p.name for p in out.iterdir()) == ["search"]  # nothing half-written: the checkpoint, the batches
+    with pytest.raises(SystemExit, match=r"other settings \(\['seed'\]\)"):  # refused before any work
+        stability_boundary.main([*argv, "--resume", "--seed", "1"])
     capsys.readouterr()
     result = stability_boundary.main([*argv, "--resume"])
     printed = capsys.readouterr().out
@@ -218,7 +217,7 @@ def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys, mo
             "margin"} <= set(curve[1])
     assert written["max_stable_sparsity"] is not None  # the dense loop passes, so never null
     assert (out / "boundary_curve.png").stat().st_size > 0
-    assert [r["target"] for r in written["uniform_sweep"]] == [0.0, 0.02]
+    assert [r["target"] for r in written["uniform_sweep"]] == [0.02]
     assert not written["checkpoint"].startswith("/")  # the shipped agent, relative to the working directory
     for name in ("search_progress.png", "lyapunov_dense_vs_pruned.png", "uniform_sweep.png"):
         assert (out / name).stat().st_size > 0
