@@ -3,6 +3,7 @@
     python -m benchmarks.latency --out benchmarks/results/latency [--models RUN/pruned_model ...] [--reps 200]
                                  [--sparsities 20 40] [--round-kept 16] [--controllers policy plan]
                                  [--runtimes jax onnxruntime iree torch] [--plan-reps 20] [--checkpoint PATH]
+                                 [--candidates OUT/search/history.json --candidate-sparsities 50 90]
 
 Controllers: the dense agent (``--checkpoint``, default the shipped one), the agent compacted at each
 ``--sparsities`` target (COM-PACT's uniform coefficient over the component groups, the latent coupling group kept;
@@ -10,7 +11,8 @@ Controllers: the dense agent (``--checkpoint``, default the shipped one), the ag
 (default all component groups) rounded to the nearest multiple of ``--round-kept`` (``pruning.round_kept_units``:
 XLA:CPU's convolutions are much slower at odd channel counts, its GEMMs at widths off its tiles: 537 × 388 × 388
 ran at 183 GFLOP/s here, 537 × 384 × 384 at 225) — and every saved model of ``--models`` (any agent
-checkpoint folder, e.g. an experiment's ``pruned_model/``). Each controller's step function
+checkpoint folder, e.g. an experiment's ``pruned_model/``), and with ``--candidates`` the search candidates nearest
+``--candidate-sparsities`` (``candidate_variants``: a plan-mode search before its verification). Each controller's step function
 (``compact_jax.tdmpc.controller``; policy ``obs -> action``, plan one MPPI step) runs on
 
 - ``jax``: ``jax.jit`` on XLA:CPU (async dispatch off, so a latency is the call's own);
@@ -30,8 +32,10 @@ PyTorch where installed); ``flops / floor`` is the latency floor of a controller
 
 Writes ``OUT/results.json`` (``machine``, ``floor_gflops``, ``rows`` = one per (model, controller, runtime) with
 ``model``, ``controller``, ``runtime``, ``sparsity``, ``params``, ``flops``, ``p50_ms``, ``p90_ms``, ``p99_ms``,
-plus ``speedups``, ``acceptance`` and the embedded-target ``projection``), ``OUT/fig1_latency.png`` (COM-PACT
-Fig. 1's form: latency per controller and runtime against the 10 Hz / 100 Hz / 1 kHz control bands, and the
+plus ``speedups`` (and against PyTorch's dense controller), ``acceptance``, ``plan_breakdown`` (per model, where
+its plan's time goes: ``benchmarks.plan_breakdown.fixed_costs``), the embedded-target ``projection`` and
+``control_rates`` (per model the highest control rate its p99 fits, measured and projected)), ``OUT/fig1_latency.png`` (COM-PACT
+Fig. 1's form: latency per controller and runtime against the 10 / 50 / 100 Hz and 1 kHz control bands, and the
 projected latency on embedded CPUs) and prints the tables.
 """
 
@@ -357,7 +361,7 @@ def control_rates(rows: list[dict], proj: list[dict]) -> list[dict]:
 
 def plot_fig1(path: Path, rows: list[dict], proj: list[dict]) -> None:
     """Latency per controller and runtime (measured, p50 with p90 whiskers) and projected on embedded CPUs,
-    against the 10 Hz / 100 Hz / 1 kHz control periods (log scale)."""
+    against the 10 / 50 / 100 Hz and 1 kHz control periods (log scale)."""
     import matplotlib
 
     matplotlib.use("Agg")
