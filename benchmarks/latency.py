@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import fnmatch
+import json
 import os
 import time
 from dataclasses import dataclass, field
@@ -162,22 +163,19 @@ def build_variants(args) -> tuple[list[Variant], object, object]:
     variants = [Variant("dense", "dense", cfg, params, 0.0, cli.display_path(cli.checkpoint_path(args)))]
     groups = find_groups(told_closed_loop_fn(TOLD(cfg.model)), params, *told_example_inputs(cfg.model))
     component = [g.name for g in groups if g.kind == COMPONENT]
+    rounded = rounded_groups(args, component)
     for target in args.sparsities:
         c = coefficients_for_sparsity(target / 100.0, groups, component)
         cs = [(None, c)]
-        if args.round_kept:  # the component groups only: the latent coupling group stays whole, as in the sweep
-            rounded = tuple(n for n in component if any(fnmatch.fnmatchcase(n, p) for p in args.round_groups))
-            if not rounded:
-                raise ValueError(f"--round-groups {' '.join(args.round_groups)} match none of the component groups "
-                                 f"{component}")
+        if args.round_kept:
             cs.append((args.round_kept, round_kept_units(groups, c, args.round_kept, rounded, mode="nearest")))
-        for rounded, coeffs in cs:
+        for multiple, coeffs in cs:
             small_cfg, small = compacted_agent(cfg, params, groups, coeffs)
             s = 1.0 - count_params(small) / dense_params
-            label = f"uniform {target:g}%" + (f", widths x{rounded}" if rounded else "")
-            variants.append(Variant(label, "compacted", small_cfg, small, s, f"sweep {target:g}%", rounded,
+            label = f"uniform {target:g}%" + (f", widths x{multiple}" if multiple else "")
+            variants.append(Variant(label, "compacted", small_cfg, small, s, f"sweep {target:g}%", multiple,
                                     {"widths": dict(small_cfg.model.widths)}))
-    variants += candidate_variants(args, cfg, params, groups, dense_params)
+    variants += candidate_variants(args, cfg, params, groups, rounded, dense_params)
     for path in args.models:
         m_cfg, m_params, info = load_controller_model(path)
         model = "dense" if info["sparsity"] == 0 else "compacted"
@@ -186,34 +184,42 @@ def build_variants(args) -> tuple[list[Variant], object, object]:
     return variants, cfg, groups
 
 
-def candidate_variants(args, cfg, params, groups, dense_params: int) -> list[Variant]:
+def rounded_groups(args, component: list[str]) -> tuple[str, ...]:
+    """The component groups ``--round-groups`` names (the latent coupling group stays whole, as in the sweep);
+    refused when ``--round-kept`` is on and they name none."""
+    rounded = tuple(n for n in component if any(fnmatch.fnmatchcase(n, p) for p in args.round_groups))
+    if args.round_kept and not rounded:
+        raise ValueError(f"--round-groups {' '.join(args.round_groups)} match none of the component groups "
+                         f"{component}")
+    return rounded
+
+
+def candidate_variants(args, cfg, params, groups, rounded: tuple[str, ...], dense_params: int) -> list[Variant]:
     """The search candidates of ``--candidates`` (a coefficient search's ``search/history.json``) nearest each
     ``--candidate-sparsities``, compacted from the dense agent without compensation (a latency does not depend on
-    the weights), each also with the kept units of ``--round-groups`` rounded *up* to ``--round-kept`` (what a
-    search with that rounding would verify and save: it removes nothing the candidate did not)."""
+    the weights), each also with the kept units of ``rounded`` rounded *up* to ``--round-kept`` (what a search with
+    that rounding would verify and save: it removes nothing the candidate did not)."""
     if not args.candidates:
         return []
-    import json
-
     history = json.loads(Path(args.candidates).read_text())
-    found = [c for c in history.get("candidates", []) if len(c.get("c", ())) == len(groups)]
+    listed = history.get("candidates") if isinstance(history, dict) else None
+    found = [c for c in listed if isinstance(c, dict) and isinstance(c.get("c"), list) and len(c["c"]) == len(groups)
+             and isinstance(c.get("sparsity"), (int, float))] if isinstance(listed, list) else []
     if not found:
         raise ValueError(f"--candidates: {args.candidates} holds no search candidate for these {len(groups)} "
                          "groups (a search/history.json of a search of this agent)")
-    rounded = tuple(g.name for g in groups if g.kind == COMPONENT
-                    and any(fnmatch.fnmatchcase(g.name, p) for p in args.round_groups))
     out, source = [], cli.display_path(args.candidates)
     for target in args.candidate_sparsities:
         cand = min(found, key=lambda c: abs(100 * c["sparsity"] - target))
         c = np.asarray(cand["c"], np.float32)
         cs = [(None, c)] + ([(args.round_kept, round_kept_units(groups, c, args.round_kept, rounded))]
-                            if args.round_kept and rounded else [])
+                            if args.round_kept else [])
         for multiple, coeffs in cs:
             small_cfg, small = compacted_agent(cfg, params, groups, coeffs)
             s = 1.0 - count_params(small) / dense_params
             label = f"candidate {100 * cand['sparsity']:.0f}%" + (f", widths x{multiple}" if multiple else "")
             out.append(Variant(label, "compacted", small_cfg, small, s,
-                               f"{source} generation {cand['generation']} (search candidate, not verified)", multiple,
+                               f"{source} generation {cand.get('generation')} (search candidate, not verified)", multiple,
                                {"widths": dict(small_cfg.model.widths)}))
     return out
 
@@ -512,7 +518,6 @@ def profile_groups(args, dense: Variant, groups, runtime: str, observations, out
 def xla_variant_rows(args, out: Path) -> list[dict]:
     """The jax rows of this benchmark rerun in a subprocess per ``--xla-flags-variants`` entry (XLA reads its
     flags once per process), each with its ``xla_flags``."""
-    import json
     import subprocess
     import sys
 

@@ -42,10 +42,6 @@ from experiments import cli  # noqa: E402
 CHAIN = 20  # products per timed call in ``gemm``
 
 
-def _median_ms(fn, reps: int, warmup: int = 3) -> float:
-    return float(np.median(time_calls(fn, reps, warmup))) * 1e3
-
-
 def _best_ms(fn, reps: int, warmup: int = 3) -> float:
     """The fastest call: a rate's ceiling on a shared machine (as the FLOP floor is measured)."""
     return float(np.min(time_calls(fn, reps, warmup))) * 1e3

@@ -92,6 +92,13 @@ def test_planner_candidates_rates_and_breakdown_on_a_tiny_agent(tmp_path):
     with pytest.raises(SystemExit, match="no search history at"):
         latency.main(["--out", str(tmp_path / "bad"), "--checkpoint", str(agent), "--candidates",
                       str(tmp_path / "missing.json")])
+    for i, wrong in enumerate(([1, 2], {"candidates": {"c": 1}}, {"candidates": [{"c": [0.1], "sparsity": 0.1}]},
+                               {"candidates": [{"c": history["candidates"][0]["c"]}]})):
+        (tmp_path / f"wrong{i}.json").write_text(json.dumps(wrong))
+        with pytest.raises(SystemExit, match="holds no search candidate"):
+            latency.main(["--out", str(tmp_path / "bad"), "--checkpoint", str(agent), "--candidates",
+                          str(tmp_path / f"wrong{i}.json")])
+    assert not (tmp_path / "bad").exists()
     out = tmp_path / "lat"
     result = latency.main(["--out", str(out), "--checkpoint", str(agent), "--sparsities", "20", "--round-kept", "4",
                            "--plan-reps", "2", "--controllers", "plan", "--runtimes", "jax",
