@@ -50,8 +50,9 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
                    help="with --controller plan: the planner that verifies the pick beside the dense agent "
                         "(default full)")
     p.add_argument("--matmul", choices=MATMULS, default="float32",
-                   help="with --controller plan: the search planner's MLP matmuls (bfloat16: operands rounded, float32 "
-                        "accumulation; the verification always runs float32)")
+                   help="with --controller plan: the search planner's MLPs (bfloat16: operands and hidden "
+                        "activations rounded, float32 accumulation and outputs; the verification always runs "
+                        "float32)")
     p.add_argument("--preset", choices=preset_names(SearchConfig), default="cpu",
                    help="search size: cpu (population 32, 20 generations, 3 episodes), gpu (256, 40, 5), cpu_plan "
                         "(8, 8, 2: --planner light on a CPU), gpu_plan (128, 20, 4) or tiny")
@@ -96,8 +97,9 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
                      "before selection, so selection, verification and the saved model use the rounded "
                      "controllers (default 16: XLA:CPU runs the encoder convolutions much faster at 16 or 32 "
                      "channels than at 17-31; rounding up only brings units back; 1: no rounding)")
-    p.add_argument("--round-groups", nargs="+", default=["encoder/Conv_*"],
-                   help="shell patterns of the group names --round-kept applies to (default: the encoder convs)")
+    p.add_argument("--round-groups", nargs="+", default=None,
+                   help="shell patterns of the group names --round-kept applies to (default: the encoder convs; "
+                        "with --controller plan also every MLP the planner rolls out: dynamics, reward, pi, q1, q2)")
     p.add_argument("--latency-budget-ms", type=cli.positive_float, default=None,
                    help="only controllers whose predicted batch-1 latency is within this many ms are feasible; the "
                         "saved one is timed too (needs --latency-model)")
@@ -135,6 +137,11 @@ def check_search_input(args) -> SearchConfig:
     return config
 
 
+def round_groups(args) -> tuple[str, ...]:
+    """``--round-groups``, or the controller's default (``ControllerKind.round_groups``)."""
+    return tuple(args.round_groups or controller_kind(args.controller).round_groups)
+
+
 def verdict_config(args) -> VerdictConfig:
     """The verdict of ``--risk``; ``ValueError`` when ``--verify-episodes`` cannot reach it."""
     if not (0 < args.risk < 1):
@@ -167,7 +174,7 @@ def settings(args) -> Settings:
                     calibration_episodes=args.calibration_episodes, select_episodes=args.select_episodes,
                     verify_episodes=args.verify_episodes, curve_episodes=args.curve_episodes,
                     back_off_resolution=args.back_off_resolution, verdict=verdict_config(args),
-                    round_kept=args.round_kept, round_groups=tuple(args.round_groups), rounds=args.rounds,
+                    round_kept=args.round_kept, round_groups=round_groups(args), rounds=args.rounds,
                     finetune=cli.finetune_config(args, args.finetune_steps) if args.finetune_steps > 0 else None,
                     latency_budget_ms=args.latency_budget_ms, resume=args.resume, time_budget=args.time_budget,
                     started=getattr(args, "started", None), progress=not args.no_progress)
@@ -197,7 +204,7 @@ def prepare(args, check=None) -> Inputs:
         if args.round_kept > 1:  # a pattern that matches no group is refused now, not after the search
             try:
                 round_kept_units(layout.groups, np.zeros(len(layout.groups), np.float32), args.round_kept,
-                                 tuple(args.round_groups))
+                                 round_groups(args))
             except ValueError as e:
                 raise ValueError(f"--round-kept: {e}") from e
         latency.append(latency_model(args, layout))

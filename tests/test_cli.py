@@ -296,3 +296,22 @@ def test_a_command_stopped_at_its_time_budget_prints_why_and_returns_its_state(t
     assert result == {"complete": False, "generations_done": 1, "generations": 2}
     assert "continue with --resume" in capsys.readouterr().out
     assert sorted(q.name for q in out.iterdir()) == ["search"]
+
+
+def test_the_searches_round_the_layers_their_controller_spends_its_time_in():
+    """``--round-groups``' default: the encoder convs for the policy; under the planner also every rolled-out MLP
+    (on TOLD's group names; the latent coupling group "encoder" stays whole); an explicit flag wins."""
+    import fnmatch
+
+    from experiments.coefficient_search import round_groups
+    from experiments.stability_boundary import build_parser
+
+    def parsed(*argv):
+        return round_groups(build_parser().parse_args(["--out", "x", *argv]))
+
+    assert parsed() == ("encoder/Conv_*",)
+    plan = parsed("--controller", "plan")
+    names = ["encoder/Conv_0", "encoder/Conv_3", "dynamics/Dense_0", "reward/Dense_1", "pi/Dense_0", "q1/Dense_1",
+             "q2/Dense_0", "encoder"]  # "encoder": the latent coupling group, never rounded
+    assert [n for n in names if any(fnmatch.fnmatchcase(n, p) for p in plan)] == names[:-1]
+    assert parsed("--controller", "plan", "--round-groups", "q1/*") == ("q1/*",)

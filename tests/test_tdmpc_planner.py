@@ -123,6 +123,14 @@ def test_bfloat16_matmuls_round_the_mlps_operands_but_not_the_encoders():
     z_exact, z_bf16 = exact.apply(params, z, a, method=TOLD.next)[0], bf16.apply(params, z, a, method=TOLD.next)[0]
     assert not np.array_equal(np.asarray(z_bf16), np.asarray(z_exact))  # the MLP's products are rounded ...
     np.testing.assert_allclose(np.asarray(z_bf16), np.asarray(z_exact), atol=0.05)  # ... to bfloat16 only
+    # What makes it fast on a GPU: the hidden activations are stored in bfloat16; the outputs stay float32.
+    for method, args, component in ((TOLD.next, (z, a), "dynamics"), (TOLD.Q, (z, a), "q1"), (TOLD.pi, (z,), "pi")):
+        jaxpr = jax.make_jaxpr(lambda *xs: bf16.apply(params, *xs, method=method))(*args)
+        products = {(e.outvars[0].aval.shape[-1], e.outvars[0].aval.dtype) for e in jaxpr.eqns
+                    if e.primitive.name == "dot_general"}
+        hidden = CFG.model.width(f"{component}/Dense_0")
+        assert (hidden, np.dtype(jnp.bfloat16)) in products and (hidden, np.float32) not in products, products
+        assert all(o.dtype == jnp.float32 for o in jaxpr.out_avals), (component, jaxpr.out_avals)
     cfg = CFG.replace(planner=dataclasses.replace(CFG.planner, matmul="bfloat16", horizon=3, iterations=4,
                                                   num_samples=64, num_pi_trajs=4, num_elites=8))
     for sign in (1.0, -1.0):  # and the planner still finds the better action

@@ -34,7 +34,10 @@ class ControllerKind:
     and a ``PlannerState`` and a PRNG key travel from step to step); ``make_act(params, cfg, *, horizon, min_std,
     explore) -> (act, initial carry)``, its ``envs.rollout`` controller; ``make_fn(cfg, params)``, its exported
     control step over ``input_names`` → ``output_names``; ``latency_reps``, repetitions of a latency measurement
-    (a plan costs ≈ 10³ policy steps)."""
+    (a plan costs ≈ 10³ policy steps); ``round_groups``, shell patterns of the layer groups a search rounds to
+    hardware-friendly widths by default — the layers its time goes to: the encoder's convolutions (XLA:CPU runs
+    them much slower at odd channel counts), and under the planner every MLP it rolls out (the products are
+    about two thirds of a plan, ``benchmarks.plan_breakdown``)."""
 
     name: str
     components: tuple[str, ...]
@@ -44,6 +47,7 @@ class ControllerKind:
     input_names: tuple[str, ...]
     output_names: tuple[str, ...]
     latency_reps: int
+    round_groups: tuple[str, ...]
     summary: str
 
 
@@ -101,14 +105,15 @@ def _plan_fn(cfg: TDMPCConfig, params):
 register_controller(ControllerKind(
     name="policy", components=("encoder", "pi"), plans=False,
     make_act=lambda params, cfg, **_: (policy_act(params, cfg), ()), make_fn=_policy_fn,
-    input_names=("obs",), output_names=("action",), latency_reps=200,
+    input_names=("obs",), output_names=("action",), latency_reps=200, round_groups=("encoder/Conv_*",),
     summary="the policy network alone, tanh(mu_pi(h(obs)))"))
 register_controller(ControllerKind(
     name="plan", components=("encoder", "dynamics", "reward", "pi", "q1", "q2"), plans=True,
     make_act=lambda params, cfg, *, horizon=None, min_std=None, explore=False: (
         plan_act(params, cfg, horizon=horizon, min_std=min_std, explore=explore), init_planner_state(cfg)),
     make_fn=_plan_fn, input_names=("obs", "mean", "first", "key"), output_names=("action", "next_mean", "next_first"),
-    latency_reps=10, summary="the MPPI planner (Hansen et al. 2022, Alg. 1)"))
+    latency_reps=10, round_groups=("encoder/Conv_*", "dynamics/*", "reward/*", "pi/*", "q1/*", "q2/*"),
+    summary="the MPPI planner (Hansen et al. 2022, Alg. 1)"))
 
 # The one list of controller names every layer and CLI uses ("controller", never "mode").
 CONTROLLERS = tuple(_KINDS)

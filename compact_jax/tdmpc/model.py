@@ -14,8 +14,10 @@ names (``Conv_0`` … ``Conv_3``, ``Dense_0`` … ``Dense_2``, ``LayerNorm_0``).
 exactly 1,548,360 parameters (COM-PACT, Table 1). Every layer takes its width from ``ModelConfig.width`` (the uniform
 width unless ``ModelConfig.widths`` overrides it), so a compacted model (``compacted.compacted_agent``) is a TOLD too.
 
-``TOLD(cfg, matmul="bfloat16")`` computes the MLPs' matrix products from bfloat16 operands with float32 accumulation
-(``bf16_dot_general``; the planner's option, ``PlannerConfig.matmul``); its params are the float32 model's.
+``TOLD(cfg, matmul="bfloat16")`` runs the MLPs in bfloat16 (the planner's option, ``PlannerConfig.matmul``): matrix
+products from bfloat16 operands accumulated in float32, the hidden layers' outputs (bias, ELU) stored in bfloat16,
+the outputs the planner adds up or feeds back (latent, reward, π's mean, Q) and the LayerNorm's statistics in float32.
+Its params are the float32 model's.
 
 Initialisation is TD-MPC's ``orthogonal_init``: orthogonal weights (gain √2 for the ReLU convolutions, 1 for linear
 layers), zero biases, and zero last layers for the reward and both Q-functions.
@@ -24,7 +26,6 @@ layers), zero biases, and zero last layers for the reward and both Q-functions.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from functools import partial
 
 import flax.linen as nn
@@ -54,10 +55,20 @@ def bf16_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_elem
                            preferred_element_type=jnp.float32)
 
 
-def _dot_general(matmul: str) -> Callable | None:
+def _layers(matmul: str) -> tuple[dict, dict]:
+    """``nn.Dense`` arguments of an MLP's hidden layers and of its output layer at precision ``matmul``.
+
+    In bfloat16 the hidden layers compute in bfloat16 (``dtype``: operands, bias and output; XLA accumulates the
+    products in float32): on a GPU the planner's rollouts are bound by moving the (samples × 512) hidden activations
+    through memory, and each one is written and read twice (the product, then bias + ELU), so storing them in
+    bfloat16 halves those bytes. The output layer keeps float32 outputs (``bf16_dot_general``): the latent is fed
+    back for the horizon and the rewards and Q are summed into the value that ranks the sequences.
+    """
     if matmul not in MATMULS:
         raise ValueError(f"matmul must be one of {MATMULS}, got {matmul!r}")
-    return None if matmul == "float32" else bf16_dot_general
+    if matmul == "float32":
+        return {}, {}
+    return {"dtype": jnp.bfloat16}, {"dot_general": bf16_dot_general}
 
 
 class Encoder(nn.Module):
@@ -97,14 +108,16 @@ class MLP(nn.Module):
     hidden: tuple[int, int]
     out_dim: int
     zero_last: bool = False
-    dot_general: Callable | None = None
+    matmul: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        dense = partial(nn.Dense, bias_init=_ZERO, dot_general=self.dot_general)
-        x = nn.elu(dense(self.hidden[0], kernel_init=_LINEAR_INIT)(x))
-        x = nn.elu(dense(self.hidden[1], kernel_init=_LINEAR_INIT)(x))
-        return dense(self.out_dim, kernel_init=_ZERO if self.zero_last else _LINEAR_INIT)(x)
+        hidden, last = _layers(self.matmul)
+        dense = partial(nn.Dense, bias_init=_ZERO, kernel_init=_LINEAR_INIT, **hidden)
+        x = nn.elu(dense(self.hidden[0])(x))
+        x = nn.elu(dense(self.hidden[1])(x))
+        return nn.Dense(self.out_dim, bias_init=_ZERO, kernel_init=_ZERO if self.zero_last else _LINEAR_INIT,
+                        **last)(x)
 
 
 class QFunction(nn.Module):
@@ -117,15 +130,16 @@ class QFunction(nn.Module):
 
     hidden: tuple[int, int]
     eps: float
-    dot_general: Callable | None = None
+    matmul: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        dense = partial(nn.Dense, bias_init=_ZERO, dot_general=self.dot_general)
-        x = dense(self.hidden[0], kernel_init=_LINEAR_INIT)(x)
+        hidden, last = _layers(self.matmul)
+        dense = partial(nn.Dense, bias_init=_ZERO, kernel_init=_LINEAR_INIT, **hidden)
+        x = dense(self.hidden[0])(x).astype(jnp.float32)  # the norm's statistics in float32 at any precision
         x = jnp.tanh(KeptUnitsLayerNorm(epsilon=self.eps, name="LayerNorm_0")(x))
-        x = nn.elu(dense(self.hidden[1], kernel_init=_LINEAR_INIT)(x))
-        return dense(1, kernel_init=_ZERO)(x)[..., 0]
+        x = nn.elu(dense(self.hidden[1])(x))
+        return nn.Dense(1, bias_init=_ZERO, kernel_init=_ZERO, **last)(x)[..., 0]
 
 
 def truncated_normal_action(mu: jax.Array, std: jax.Array, key: jax.Array, clip: float = 0.3) -> jax.Array:
@@ -142,23 +156,23 @@ def truncated_normal_action(mu: jax.Array, std: jax.Array, key: jax.Array, clip:
 
 class TOLD(nn.Module):
     """The TOLD model; call its methods through ``model.apply(params, ..., method=TOLD.<name>)``. ``matmul``: the
-    precision of the MLPs' matrix products (``"float32"``, or ``"bfloat16"``: see ``bf16_dot_general``)."""
+    MLPs' precision (``"float32"``, or ``"bfloat16"``: see ``_layers``)."""
 
     cfg: ModelConfig
     matmul: str = "float32"
 
     def setup(self):
-        c, dot = self.cfg, _dot_general(self.matmul)
+        c, m = self.cfg, self.matmul
 
         def hidden(name: str) -> tuple[int, int]:
             return c.width(f"{name}/Dense_0"), c.width(f"{name}/Dense_1")
 
         self._encoder = Encoder(c, name="encoder")
-        self._dynamics = MLP(hidden("dynamics"), c.width("dynamics/Dense_2"), dot_general=dot, name="dynamics")
-        self._reward = MLP(hidden("reward"), 1, zero_last=True, dot_general=dot, name="reward")
-        self._pi = MLP(hidden("pi"), c.action_dim, dot_general=dot, name="pi")
-        self._q1 = QFunction(hidden("q1"), c.layer_norm_eps, dot_general=dot, name="q1")
-        self._q2 = QFunction(hidden("q2"), c.layer_norm_eps, dot_general=dot, name="q2")
+        self._dynamics = MLP(hidden("dynamics"), c.width("dynamics/Dense_2"), matmul=m, name="dynamics")
+        self._reward = MLP(hidden("reward"), 1, zero_last=True, matmul=m, name="reward")
+        self._pi = MLP(hidden("pi"), c.action_dim, matmul=m, name="pi")
+        self._q1 = QFunction(hidden("q1"), c.layer_norm_eps, matmul=m, name="q1")
+        self._q2 = QFunction(hidden("q2"), c.layer_norm_eps, matmul=m, name="q2")
 
     def encode(self, obs: jax.Array, first_conv: jax.Array | None = None) -> jax.Array:
         """``z = h(s)``: uint8 pixels (..., 28, 28, 9) → latent (..., latent_dim, or its compacted width);

@@ -11,8 +11,8 @@ action of one elite drawn by weight — inside the graph (``jax.random.categoric
 the elites are kept in sample order (``elite_indices``), so a rounding difference between runtimes does not change
 which one a key draws.
 The planning mean is warm-started from the previous step's, shifted by one (``PlannerState``).
-``cfg.planner.matmul = "bfloat16"`` runs the rolled-out MLPs' matrix products from bfloat16 operands
-(``model.bf16_dot_general``).
+``cfg.planner.matmul = "bfloat16"`` runs the rolled-out MLPs in bfloat16 (products from bfloat16 operands, hidden
+activations stored in bfloat16, outputs in float32; ``model._layers``).
 
 ``plan`` has no batch dimension of its own; ``jax.vmap`` it over environments (obs, state, key) and/or over a
 leading axis of ``params`` (a population of controllers). The configuration is a static argument, so a vmapped
