@@ -140,7 +140,9 @@ def run(args):
         for n in args.population:
             for blocks in args.blocks:
                 row = {"matmul": matmul, **time_generations(pb, args, n, blocks)}
-                peak = peaks.get("bf16" if matmul == "bfloat16" else "fp32")
+                # XLA runs float32 products as TF32 on the tensor cores where there are any (a GPU's default
+                # precision): 88 TFLOP/s measured on an H200, above its 67 TFLOP/s fp32 peak.
+                peak = peaks.get("bf16") if matmul == "bfloat16" else peaks.get("tf32", peaks.get("fp32"))
                 row["fraction_of_peak"] = None if peak is None else row["achieved_flops"] / peak
                 one = next((r for r in rows if r["matmul"] == matmul and r["population"] == n and r["blocks"] == 1),
                            None)
