@@ -373,8 +373,9 @@ def summary_lines(result: dict) -> list[str]:
     out(f"max stable sparsity: {'none' if mss is None else f'{100 * mss:.2f} % of TOLD'}")
     if result.get("round_kept"):
         r = result["round_kept"]
-        out(f"kept units of {', '.join(r['groups'])} rounded up to multiples of {r['multiple']}: sparsity "
-              f"{100 * r['search_sparsity']:.2f} % as searched -> {100 * result['sparsity']:.2f} % as saved")
+        rounded = (result.get("selection") or {}).get("picked_sparsity", result["sparsity"])  # before any back-off
+        out(f"kept units of {', '.join(r['groups'])} rounded up to multiples of {r['multiple']}: the pick's sparsity "
+              f"{100 * r['search_sparsity']:.2f} % as searched -> {100 * rounded:.2f} % rounded")
     if result.get("latency"):
         lat = result["latency"]
         out(f"latency budget {lat['budget_ms']:g} ms: predicted {lat['predicted_ms']:.3f} ms, measured p50 "
