@@ -375,9 +375,11 @@ def plot_fig1(path: Path, rows: list[dict], proj: list[dict]) -> None:
 
     runtimes = [rt for rt in RUNTIMES if any(r["runtime"] == rt for r in rows)]
     labels = list(dict.fromkeys(r["label"] for r in rows))
-    fig, axes = plt.subplots(1, 3, figsize=(17, 6.5), gridspec_kw={"width_ratios": [2, 2, 1.6]})
+    controllers = [c for c in CONTROLLERS if any(r["controller"] == c for r in rows)]  # a panel for each timed one
+    fig, axes = plt.subplots(1, len(controllers) + 1, figsize=(4.5 + 6.5 * len(controllers), 6.5),
+                             gridspec_kw={"width_ratios": [2] * len(controllers) + [1.6]})
     colours = dict(zip(runtimes, ("tab:blue", "tab:orange", "tab:green", "tab:red")))
-    for ax, controller in zip(axes[:2], ("policy", "plan")):
+    for ax, controller in zip(axes[:-1], controllers):
         width = 0.8 / max(1, len(runtimes))
         for k, rt in enumerate(runtimes):
             xs, ys, err = [], [], []
@@ -394,11 +396,12 @@ def plot_fig1(path: Path, rows: list[dict], proj: list[dict]) -> None:
         ax.set_xticks(range(len(labels)), labels, rotation=35, ha="right", fontsize=8)
         ax.set(title=f"{controller}: measured on this CPU (p50, p90 whisker)", ylabel="latency (ms)")
         if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=8, loc="upper right")
-    ax = axes[2]
+            ax.legend(fontsize=8, loc="best")
+    ax = axes[-1]
     targets = list(TARGETS)
-    for controller, marker in (("policy", "o"), ("plan", "s")):
-        for lab in ("dense", *[lab for lab in labels if lab != "dense"][:1]):
+    for controller in controllers:
+        marker = {"policy": "o", "plan": "s"}.get(controller, "^")
+        for lab in ("dense", *[lab for lab in labels if lab != "dense"][:2]):
             hit = [p for p in proj if p["label"] == lab and p["controller"] == controller]
             if hit:
                 ax.plot(range(len(hit)), [p["projected_ms"] for p in hit], marker=marker, ls="-" if lab == "dense"

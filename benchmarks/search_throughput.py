@@ -19,8 +19,9 @@ that many; ``scaling`` compares each row with ``blocks = 1`` at the same populat
 where it changes no verdict: ``--verdict-check K`` runs a fixed set of controllers (dense, and uniform pruning of
 the planner-only groups — dynamics, reward, Q — at 5, 10 and 20 % of TOLD) on K fresh episodes with every
 ``--matmul`` and reports whether each episode's V verdict is the same as with float32
-(``verdict_check.keeps_verdicts``; use >= 64 episodes), the angle flags (settled at the last step) apart: on an
-already-unstable controller they are chaos, not precision. Writes ``search_throughput_<platform>[_<controller>].json``.
+(``verdict_check.keeps_verdicts``; use >= 64 episodes; ``v_verdicts_differ`` counts them, beside the control
+``float32_highest``: float32 with full-precision products, what rounding alone flips), the angle flags (settled at
+the last step) apart: on an already-unstable controller they are chaos, not precision. Writes ``search_throughput_<platform>[_<controller>].json``.
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ from experiments import cli
 STEPS = 125  # agent steps per episode
 VERDICT_GROUPS = ("dynamics/", "reward/", "q1/", "q2/")  # the groups only the planner reads
 VERDICT_SPARSITIES = (0.05, 0.10, 0.20)
+CONTROL = "float32_highest"  # the verdict check's control: float32 with every product at full precision
 
 
 def build_parser():
@@ -108,18 +110,28 @@ def verdict_check(problems: dict[str, Problem], episodes: int, seed: int) -> dic
     cs = [coefficients_for_sparsity(s, base.groups, which=names) for s in VERDICT_SPARSITIES]
     keys = episode_keys(seed, VERIFICATION_STREAM, episodes)
     runs = {m: judge(p, cs, keys).raw for m, p in problems.items()}
+    # The control: float32 itself under another rounding (every product at full float32 precision instead of the
+    # backend's default, TF32 on a GPU's tensor cores). The verdicts it flips are the floor of what rounding alone
+    # does to near-boundary episodes, against which a reduced precision's flips can be read. On a CPU the two are
+    # the same arithmetic.
+    with jax.default_matmul_precision("highest"):
+        control = judge(base, cs, keys).raw
     verdicts = {m: {k: np.asarray(raw["per_episode"][k]).astype(bool).tolist() for k in ("stable", "angle_settled")}
-                for m, raw in runs.items()}
-    returns = {m: np.asarray(raw["aggregate"]["return_mean"]).round(1).tolist() for m, raw in runs.items()}
+                for m, raw in {**runs, CONTROL: control}.items()}
+    returns = {m: np.asarray(raw["aggregate"]["return_mean"]).round(1).tolist()
+               for m, raw in {**runs, CONTROL: control}.items()}
     # The decision is V's verdict (what the search judges by); the angle flags are reported apart: on controllers
     # that are already unstable, where the pole happens to be at the last step is chaos, not precision.
     agree = {m: verdicts[m]["stable"] == verdicts["float32"]["stable"] for m in problems}
+    flips = {m: int(np.sum(np.asarray(verdicts[m]["stable"]) != np.asarray(verdicts["float32"]["stable"])))
+             for m in verdicts}
     angle_flags = {m: int(np.sum(np.asarray(verdicts[m]["angle_settled"])
-                                 != np.asarray(verdicts["float32"]["angle_settled"]))) for m in problems}
+                                 != np.asarray(verdicts["float32"]["angle_settled"]))) for m in verdicts}
     return {"episodes": episodes, "seed_stream": VERIFICATION_STREAM, "groups": names,
             "controllers": ["dense"] + [f"uniform {100 * s:g} %" for s in VERDICT_SPARSITIES],
             "verdicts": verdicts, "return_mean": returns, "agrees_with_float32": agree,
-            "angle_flags_differ": angle_flags, "keeps_verdicts": all(agree.values())}
+            "v_verdicts_differ": flips, "control": CONTROL, "angle_flags_differ": angle_flags,
+            "keeps_verdicts": all(agree.values())}
 
 
 def run(args):
@@ -177,7 +189,10 @@ def run(args):
         print(f"verdict check ({check['episodes']} episodes of {', '.join(check['controllers'])}): "
               + ", ".join(f"{m} V verdicts {'agree' if a else 'DIFFER'} (angle flags differ on "
                           f"{check['angle_flags_differ'][m]})" for m, a in check["agrees_with_float32"].items())
-              + f" -> {'keep' if check['keeps_verdicts'] else 'do not use'} the reduced precision")
+              + f" -> {'keep' if check['keeps_verdicts'] else 'do not use'} the reduced precision; V verdicts "
+              "that differ from float32's: " + ", ".join(f"{m} {n}" for m, n in check["v_verdicts_differ"].items()
+                                                          if m != "float32")
+              + f" (of {check['episodes'] * len(check['controllers'])}; {CONTROL}: float32's own rounding floor)")
     print(f"wrote {path}")
     return result
 
