@@ -1,7 +1,7 @@
 """Throughput of the coefficient search: whole CMA-ES generations on the shipped agent and its V.
 
     python -m benchmarks.search_throughput --out benchmarks/results [--controller policy|plan] [--planner full|light]
-        [--population 8 32 64] [--episodes 3] [--generations 3] [--blocks 1 2] [--matmul float32 bfloat16]
+        [--population 8 32 64] [--episodes 3] [--generations 3] [--blocks 1 2] [--matmul float32 bfloat16 float16]
         [--verdict-check 3]
 
 Each generation is what ``experiments.stability_boundary --compensation none`` runs (the searches' default per-candidate
@@ -15,7 +15,7 @@ the FLOPs counted analytically (XLA's ``cost_analysis`` counts a loop body once)
 ray-cast frame not counted. ``--blocks`` (``compact_jax.search.sharding``): one block per device where there are
 that many; ``scaling`` compares each row with ``blocks = 1`` at the same population.
 
-``--matmul bfloat16`` times the planner with bfloat16 matrix products (``PlannerConfig.matmul``). It is kept only
+``--matmul bfloat16`` (or ``float16``) times the planner's MLPs in 16 bits (``PlannerConfig.matmul``). It is kept only
 where it changes no verdict: ``--verdict-check K`` runs a fixed set of controllers (dense, and uniform pruning of
 the planner-only groups — dynamics, reward, Q — at 5, 10 and 20 % of TOLD) on K fresh episodes with every
 ``--matmul`` and reports whether each episode's V verdict is the same as with float32
@@ -154,7 +154,8 @@ def run(args):
                 row = {"matmul": matmul, **time_generations(pb, args, n, blocks)}
                 # XLA runs float32 products as TF32 on the tensor cores where there are any (a GPU's default
                 # precision): 88 TFLOP/s measured on an H200, above its 67 TFLOP/s fp32 peak.
-                peak = peaks.get("bf16") if matmul == "bfloat16" else peaks.get("tf32", peaks.get("fp32"))
+                # (float16 products run at bfloat16's rate on the tensor cores)
+                peak = peaks.get("bf16") if matmul != "float32" else peaks.get("tf32", peaks.get("fp32"))
                 row["fraction_of_peak"] = None if peak is None else row["achieved_flops"] / peak
                 one = next((r for r in rows if r["matmul"] == matmul and r["population"] == n and r["blocks"] == 1),
                            None)

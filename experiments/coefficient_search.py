@@ -50,9 +50,9 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
                    help="with --controller plan: the planner that verifies the pick beside the dense agent "
                         "(default full)")
     p.add_argument("--matmul", choices=MATMULS, default="float32",
-                   help="with --controller plan: the search planner's MLPs (bfloat16: operands and hidden "
-                        "activations rounded, float32 accumulation and outputs; the verification always runs "
-                        "float32)")
+                   help="with --controller plan: the search planner's MLPs (bfloat16 / float16: operands and "
+                        "hidden activations in 16 bits, float32 accumulation and outputs; the verification always "
+                        "runs float32)")
     p.add_argument("--preset", choices=preset_names(SearchConfig), default="cpu",
                    help="search size: cpu (population 32, 20 generations, 3 episodes), gpu (256, 40, 5), cpu_plan "
                         "(8, 8, 2: --planner light on a CPU), gpu_plan (128, 20, 4) or tiny")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from compact_jax.tdmpc.config import TDMPCConfig
-from compact_jax.tdmpc.model import TOLD, bf16_dot_general, init_params
+from compact_jax.tdmpc.model import TOLD, init_params, rounded_dot_general
 from compact_jax.tdmpc.planner import elite_indices, init_planner_state, plan, policy_action
 
 CFG = TDMPCConfig.tiny()
@@ -112,9 +112,10 @@ def test_vmap_over_environments_with_shared_params_and_policy_action():
 def test_bfloat16_matmuls_round_the_mlps_operands_but_not_the_encoders():
     x = jax.random.normal(jax.random.key(13), (4, 51))
     w = jax.random.normal(jax.random.key(14), (51, 16))
-    rounded = x.astype(jnp.bfloat16).astype(jnp.float32) @ w.astype(jnp.bfloat16).astype(jnp.float32)
-    np.testing.assert_allclose(np.asarray(bf16_dot_general(x, w, (((1,), (0,)), ((), ())))), np.asarray(rounded),
-                               rtol=1e-6, atol=1e-6)
+    for dtype in (jnp.bfloat16, jnp.float16):
+        rounded = x.astype(dtype).astype(jnp.float32) @ w.astype(dtype).astype(jnp.float32)
+        got = rounded_dot_general(x, w, (((1,), (0,)), ((), ())), operand_dtype=dtype)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(rounded), rtol=1e-6, atol=1e-6)
     params, obs = init_params(CFG.model, jax.random.key(11)), _obs(jax.random.key(12), (2,))
     exact, bf16 = TOLD(CFG.model), TOLD(CFG.model, matmul="bfloat16")
     z = exact.apply(params, obs, method=TOLD.encode)
@@ -123,14 +124,19 @@ def test_bfloat16_matmuls_round_the_mlps_operands_but_not_the_encoders():
     z_exact, z_bf16 = exact.apply(params, z, a, method=TOLD.next)[0], bf16.apply(params, z, a, method=TOLD.next)[0]
     assert not np.array_equal(np.asarray(z_bf16), np.asarray(z_exact))  # the MLP's products are rounded ...
     np.testing.assert_allclose(np.asarray(z_bf16), np.asarray(z_exact), atol=0.05)  # ... to bfloat16 only
-    # What makes it fast on a GPU: the hidden activations are stored in bfloat16; the outputs stay float32.
-    for method, args, component in ((TOLD.next, (z, a), "dynamics"), (TOLD.Q, (z, a), "q1"), (TOLD.pi, (z,), "pi")):
-        jaxpr = jax.make_jaxpr(lambda *xs: bf16.apply(params, *xs, method=method))(*args)
-        products = {(e.outvars[0].aval.shape[-1], e.outvars[0].aval.dtype) for e in jaxpr.eqns
-                    if e.primitive.name == "dot_general"}
-        hidden = CFG.model.width(f"{component}/Dense_0")
-        assert (hidden, np.dtype(jnp.bfloat16)) in products and (hidden, np.float32) not in products, products
-        assert all(o.dtype == jnp.float32 for o in jaxpr.out_avals), (component, jaxpr.out_avals)
+    # What makes it fast on a GPU: the hidden activations are stored in 16 bits; the outputs stay float32.
+    for matmul, dtype in (("bfloat16", jnp.bfloat16), ("float16", jnp.float16)):
+        reduced = TOLD(CFG.model, matmul=matmul)
+        for method, args, component in ((TOLD.next, (z, a), "dynamics"), (TOLD.Q, (z, a), "q1"),
+                                         (TOLD.pi, (z,), "pi")):
+            jaxpr = jax.make_jaxpr(lambda *xs: reduced.apply(params, *xs, method=method))(*args)
+            products = {(e.outvars[0].aval.shape[-1], e.outvars[0].aval.dtype) for e in jaxpr.eqns
+                        if e.primitive.name == "dot_general"}
+            hidden = CFG.model.width(f"{component}/Dense_0")
+            assert (hidden, np.dtype(dtype)) in products and (hidden, np.float32) not in products, products
+            assert all(o.dtype == jnp.float32 for o in jaxpr.out_avals), (component, jaxpr.out_avals)
+    z16 = TOLD(CFG.model, matmul="float16").apply(params, z, a, method=TOLD.next)[0]
+    np.testing.assert_allclose(np.asarray(z16), np.asarray(z_exact), atol=0.01)  # float16: 3 more mantissa bits
     cfg = CFG.replace(planner=dataclasses.replace(CFG.planner, matmul="bfloat16", horizon=3, iterations=4,
                                                   num_samples=64, num_pi_trajs=4, num_elites=8))
     for sign in (1.0, -1.0):  # and the planner still finds the better action
@@ -138,4 +144,4 @@ def test_bfloat16_matmuls_round_the_mlps_operands_but_not_the_encoders():
                    for k in range(3)]
         assert sign * np.mean(actions) > 0.7, (sign, actions)
     with pytest.raises(ValueError, match="matmul"):
-        dataclasses.replace(CFG.planner, matmul="float16")
+        dataclasses.replace(CFG.planner, matmul="float8")

@@ -139,7 +139,7 @@ class ModelConfig:
         return size
 
 
-MATMULS = ("float32", "bfloat16")  # PlannerConfig.matmul: the planner MLPs' matrix-product precision
+MATMULS = ("float32", "bfloat16", "float16")  # PlannerConfig.matmul: the planner MLPs' precision
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,10 +148,10 @@ class PlannerConfig:
 
     ``num_pi_trajs`` = int(mixture_coef · num_samples) = int(0.05 · 512) = 25 trajectories come from the policy.
     ``matmul``: the precision of the matrix products of the MLPs the planner rolls out (dynamics, reward, pi, Q;
-    not the encoder): ``"float32"`` (TD-MPC's) or ``"bfloat16"`` (operands rounded to bfloat16, products accumulated
-    in float32, the hidden activations stored in bfloat16 and the MLPs' outputs in float32: ``model._layers`` —
-    tensor-core speed and half the activation bytes on a GPU; an option for the search, kept only where it changes
-    no stability verdict, see ``benchmarks.search_throughput``).
+    not the encoder): ``"float32"`` (TD-MPC's), ``"bfloat16"`` or ``"float16"`` (operands rounded to 16 bits,
+    products accumulated in float32, the hidden activations stored in 16 bits and the MLPs' outputs in float32:
+    ``model._layers`` — tensor-core speed and half the activation bytes on a GPU; an option for the search, kept
+    only where it changes no stability verdict, see ``benchmarks.search_throughput``).
     """
 
     horizon: int = 5

@@ -14,9 +14,10 @@ names (``Conv_0`` … ``Conv_3``, ``Dense_0`` … ``Dense_2``, ``LayerNorm_0``).
 exactly 1,548,360 parameters (COM-PACT, Table 1). Every layer takes its width from ``ModelConfig.width`` (the uniform
 width unless ``ModelConfig.widths`` overrides it), so a compacted model (``compacted.compacted_agent``) is a TOLD too.
 
-``TOLD(cfg, matmul="bfloat16")`` runs the MLPs in bfloat16 (the planner's option, ``PlannerConfig.matmul``): matrix
-products from bfloat16 operands accumulated in float32, the hidden layers' outputs (bias, ELU) stored in bfloat16,
-the outputs the planner adds up or feeds back (latent, reward, π's mean, Q) and the LayerNorm's statistics in float32.
+``TOLD(cfg, matmul="bfloat16")`` (or ``"float16"``) runs the MLPs in 16 bits (the planner's option,
+``PlannerConfig.matmul``): matrix products from 16-bit operands accumulated in float32, the hidden layers' outputs
+(bias, ELU) stored in 16 bits, the outputs the planner adds up or feeds back (latent, reward, π's mean, Q) and the
+LayerNorm's statistics in float32.
 Its params are the float32 model's.
 
 Initialisation is TD-MPC's ``orthogonal_init``: orthogonal weights (gain √2 for the ReLU convolutions, 1 for linear
@@ -46,29 +47,38 @@ def _pixels(obs: jax.Array) -> jax.Array:
     return obs.reshape((-1, *obs.shape[-3:])).astype(jnp.float32) / 255.0
 
 
-def bf16_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
-    """``lax.dot_general`` with both operands rounded to bfloat16 and the products accumulated in float32 (XLA's
-    BF16_BF16_F32 dot algorithm, spelled out: XLA:CPU ignores the algorithm, so this is what every backend runs).
-    The products of two bfloat16 numbers are exact in float32, so only the rounding of the operands differs."""
+def rounded_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None, *,
+                        operand_dtype=jnp.bfloat16):
+    """``lax.dot_general`` with both operands rounded to ``operand_dtype`` (bfloat16 or float16) and the products
+    accumulated in float32 (XLA's BF16_BF16_F32 / F16_F16_F32 dot algorithms, spelled out: XLA:CPU ignores the
+    algorithm, so this is what every backend runs). The product of two such numbers is exact in float32, so only
+    the rounding of the operands differs."""
     del precision, preferred_element_type
-    return lax.dot_general(lhs.astype(jnp.bfloat16), rhs.astype(jnp.bfloat16), dimension_numbers,
+    return lax.dot_general(lhs.astype(operand_dtype), rhs.astype(operand_dtype), dimension_numbers,
                            preferred_element_type=jnp.float32)
+
+
+_REDUCED = {"bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
 
 def _layers(matmul: str) -> tuple[dict, dict]:
     """``nn.Dense`` arguments of an MLP's hidden layers and of its output layer at precision ``matmul``.
 
-    In bfloat16 the hidden layers compute in bfloat16 (``dtype``: operands, bias and output; XLA accumulates the
-    products in float32): on a GPU the planner's rollouts are bound by moving the (samples × 512) hidden activations
-    through memory, and each one is written and read twice (the product, then bias + ELU), so storing them in
-    bfloat16 halves those bytes. The output layer keeps float32 outputs (``bf16_dot_general``): the latent is fed
-    back for the horizon and the rewards and Q are summed into the value that ranks the sequences.
+    In bfloat16 or float16 the hidden layers compute in that type (``dtype``: operands, bias and output; XLA
+    accumulates the products in float32): on a GPU the planner's rollouts are bound by moving the (samples × 512)
+    hidden activations through memory, and each one is written and read twice (the product, then bias + ELU), so
+    storing them in 16 bits halves those bytes. The output layer keeps float32 outputs (``rounded_dot_general``):
+    the latent is fed back for the horizon and the rewards and Q are summed into the value that ranks the
+    sequences. float16 keeps TF32's 10-bit mantissa — what a GPU's float32 products round their operands to —
+    where bfloat16 keeps 7; its range (65,504) is ~500 × the largest hidden activation of the shipped agent's
+    rollouts (130, in pi's second layer).
     """
     if matmul not in MATMULS:
         raise ValueError(f"matmul must be one of {MATMULS}, got {matmul!r}")
     if matmul == "float32":
         return {}, {}
-    return {"dtype": jnp.bfloat16}, {"dot_general": bf16_dot_general}
+    dtype = _REDUCED[matmul]
+    return {"dtype": dtype}, {"dot_general": partial(rounded_dot_general, operand_dtype=dtype)}
 
 
 class Encoder(nn.Module):
@@ -156,7 +166,7 @@ def truncated_normal_action(mu: jax.Array, std: jax.Array, key: jax.Array, clip:
 
 class TOLD(nn.Module):
     """The TOLD model; call its methods through ``model.apply(params, ..., method=TOLD.<name>)``. ``matmul``: the
-    MLPs' precision (``"float32"``, or ``"bfloat16"``: see ``_layers``)."""
+    MLPs' precision (``"float32"``, or ``"bfloat16"`` / ``"float16"``: see ``_layers``)."""
 
     cfg: ModelConfig
     matmul: str = "float32"
