@@ -17,8 +17,7 @@ width unless ``ModelConfig.widths`` overrides it), so a compacted model (``compa
 ``TOLD(cfg, matmul="bfloat16")`` (or ``"float16"``) runs the MLPs in 16 bits (the planner's option,
 ``PlannerConfig.matmul``): matrix products from 16-bit operands accumulated in float32, the hidden layers' outputs
 (bias, ELU) stored in 16 bits, the outputs the planner adds up or feeds back (latent, reward, π's mean, Q) and the
-LayerNorm's statistics in float32.
-Its params are the float32 model's.
+LayerNorm's statistics in float32. Its params are the float32 model's.
 
 Initialisation is TD-MPC's ``orthogonal_init``: orthogonal weights (gain √2 for the ReLU convolutions, 1 for linear
 layers), zero biases, and zero last layers for the reward and both Q-functions.
