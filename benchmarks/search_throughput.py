@@ -21,7 +21,8 @@ the planner-only groups — dynamics, reward, Q — at 5, 10 and 20 % of TOLD) o
 ``--matmul`` and reports whether each episode's V verdict is the same as with float32
 (``verdict_check.keeps_verdicts``; use >= 64 episodes; ``v_verdicts_differ`` counts them, beside the control
 ``float32_highest``: float32 with full-precision products, what rounding alone flips), the angle flags (settled at
-the last step) apart: on an already-unstable controller they are chaos, not precision. Writes ``search_throughput_<platform>[_<controller>].json``.
+the last step) apart: on an already-unstable controller they are chaos, not precision.
+Writes ``search_throughput_<platform>[_<controller>].json``.
 """
 
 from __future__ import annotations
@@ -153,8 +154,8 @@ def run(args):
             for blocks in args.blocks:
                 row = {"matmul": matmul, **time_generations(pb, args, n, blocks)}
                 # XLA runs float32 products as TF32 on the tensor cores where there are any (a GPU's default
-                # precision): 88 TFLOP/s measured on an H200, above its 67 TFLOP/s fp32 peak.
-                # (float16 products run at bfloat16's rate on the tensor cores)
+                # precision: 88 TFLOP/s measured on an H200, above its 67 TFLOP/s fp32 peak); float16 products run
+                # at bfloat16's rate.
                 peak = peaks.get("bf16") if matmul != "float32" else peaks.get("tf32", peaks.get("fp32"))
                 row["fraction_of_peak"] = None if peak is None else row["achieved_flops"] / peak
                 one = next((r for r in rows if r["matmul"] == matmul and r["population"] == n and r["blocks"] == 1),
