@@ -117,10 +117,10 @@ def verdict_check(problems: dict[str, Problem], episodes: int, seed: int) -> dic
     # the same arithmetic.
     with jax.default_matmul_precision("highest"):
         control = judge(base, cs, keys).raw
+    judged = {**runs, CONTROL: control}
     verdicts = {m: {k: np.asarray(raw["per_episode"][k]).astype(bool).tolist() for k in ("stable", "angle_settled")}
-                for m, raw in {**runs, CONTROL: control}.items()}
-    returns = {m: np.asarray(raw["aggregate"]["return_mean"]).round(1).tolist()
-               for m, raw in {**runs, CONTROL: control}.items()}
+                for m, raw in judged.items()}
+    returns = {m: np.asarray(raw["aggregate"]["return_mean"]).round(1).tolist() for m, raw in judged.items()}
     # The decision is V's verdict (what the search judges by); the angle flags are reported apart: on controllers
     # that are already unstable, where the pole happens to be at the last step is chaos, not precision.
     agree = {m: verdicts[m]["stable"] == verdicts["float32"]["stable"] for m in problems}
