@@ -33,6 +33,7 @@ per-step numbers are still reported); the policy keeps both.
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
 import time
 from pathlib import Path
@@ -58,6 +59,7 @@ from compact_jax.lyapunov.closed_loop import v_features, verdict_starts
 from compact_jax.lyapunov.io import load_criteria, load_lyapunov, lyapunov_path
 from compact_jax.lyapunov.verdict import VerdictConfig, episode_verdict
 from compact_jax.presets import from_preset, preset_names
+from compact_jax.search.cache import TraceCache, cached
 from compact_jax.search.planners import PLANNERS, planner_config
 from compact_jax.tdmpc.checkpoint import agent_env, default_checkpoint_path, load_agent
 from compact_jax.tdmpc.controller import CONTROLLERS, controller_step, key_sequence
@@ -232,18 +234,30 @@ def build_parser():
                    help="closed loop: the verdict episodes' phases (default; tiny for tests)")
     p.add_argument("--dense", default=None,
                    help="closed loop: the dense agent whose V (DENSE/lyapunov) judges it (default: the shipped agent)")
+    cli.add_positive(p, "--threads", os.cpu_count() or 1,
+                     "closed loop: CPU threads of ONNX Runtime and IREE (default: this machine's cores; the "
+                     "per-step parity check and the latency benchmark use 1)")
+    p.add_argument("--resume", action="store_true",
+                   help=f"closed loop: read back the episodes an earlier run of the same command finished "
+                        f"(OUT/{CLOSED_LOOP_CACHE}/, keyed by the programs, starts, keys and settings) and run the rest")
     cli.add_seed(p, help="seed of the recorded episode, the planner keys and the closed-loop starts")
     cli.add_no_progress(p)
     return p
 
 
 CLOSED_LOOP_STREAM = 11  # fold_in(key(seed), 11): the closed-loop parity's starts, apart from the search's streams
+CLOSED_LOOP_CACHE = "closed_loop_episodes"  # OUT/<this>/<digest>.npz: one finished episode of one runtime
 
 
-def closed_loop_parity(step, artifacts: dict, env, args) -> dict:
+def closed_loop_parity(step, artifacts: dict, env, args, out: Path, program: tuple) -> dict:
     """Every format's step as the controller of ``env`` on ``--closed-loop-episodes`` verdict episodes, and JAX's
     (``jit`` of the step) on the same: per format, the episodes whose verdict (certified, settled) differs from
-    JAX's, the mean returns and their relative difference, and where the actions first part (> 1e-3)."""
+    JAX's, the mean returns and their relative difference, and where the actions first part (> 1e-3).
+
+    Each finished episode is stored (``OUT/closed_loop_episodes/``, ``search.cache.TraceCache``) under the digest
+    of what determines it: the format, the ``program`` it was exported from (params, config, controller, and the
+    exporters' and runtimes' versions), the threads, the start, push, keys and length, and V. Under the full planner an episode is minutes of CPU, so
+    ``--resume`` reads the finished ones back bit for bit and runs the rest; a fresh run clears the folder."""
     dense = default_checkpoint_path() if args.dense is None else Path(args.dense)
     ref_cfg, ref = load_agent(dense)
     lyap_cfg, v_variables, meta = load_lyapunov(lyapunov_path(dense), ref_params=ref)
@@ -253,24 +267,37 @@ def closed_loop_parity(step, artifacts: dict, env, args) -> dict:
     starts, kicks, act_keys = verdict_starts(keys, verdict.kick)
     starts, kicks = np.asarray(starts), np.asarray(kicks)
     runner = EpisodeRunner(env, v_features(ref, v_variables, ref_cfg, lyap_cfg))
-    runs = {"jax": load_runtime("jax", step.fn),
-            **{fmt: load_runtime(FORMAT_RUNTIMES[fmt], artifacts[fmt]) for fmt in FORMAT_RUNTIMES if fmt in artifacts}}
+    runs = {"jax": lambda: load_runtime("jax", step.fn),
+            **{fmt: (lambda fmt=fmt: load_runtime(FORMAT_RUNTIMES[fmt], artifacts[fmt], args.threads))
+               for fmt in FORMAT_RUNTIMES if fmt in artifacts}}
+    cache = TraceCache(out / CLOSED_LOOP_CACHE)
+    if not args.resume:
+        cache.clear()  # a fresh run reads nothing of an older one
     task, length = env.episode_length, verdict.length(env.episode_length)
+    shared = (v_variables, dataclasses.asdict(env.config), verdict.to_dict(), length)
     judged, actions = {}, {}
     with tqdm(total=len(runs) * len(keys), desc="closed loop", unit="episode", disable=args.no_progress) as bar:
-        for name, run in runs.items():
-            eps = []
+        for name, make in runs.items():
+            eps, run = [], None
             for i in range(len(keys)):
-                eps.append(runner.episode(step, run, starts[i], verdict.kick_step(task), float(kicks[i]), act_keys[i],
-                                          length))
+                def compute(i=i):
+                    nonlocal run
+                    run = make() if run is None else run  # loaded once, and only if an episode is not stored
+                    return runner.episode(step, run, starts[i], verdict.kick_step(task), float(kicks[i]),
+                                          act_keys[i], length)
+                threads = 0 if name in ("jax", "stablehlo") else args.threads
+                eps.append(cached(cache, ("closed-loop episode", name, *program, threads, starts[i], kicks[i],
+                                          act_keys[i], *shared), compute))
                 bar.update(1)
             tr = {k: np.stack([e[k] for e in eps]) for k in eps[0]}
             judged[name] = episode_verdict(tr["v"], tr["angle"], tr["velocity"], tr["reward"], tr["invalid"], criteria,
                                            verdict, task)
             actions[name] = tr["actions"]
     ref_j = judged["jax"]
+    if cache.hits:
+        print(f"resumed: {cache.hits} finished closed-loop episodes read back from {cache.root}")
     out = {"episodes": len(keys), "seed_stream": CLOSED_LOOP_STREAM, "verdict": verdict.to_dict(),
-           "return_tolerance": args.return_tolerance,
+           "return_tolerance": args.return_tolerance, "threads": args.threads, "episodes_read_back": cache.hits,
            "jax": {"certified": int(ref_j["certified"].sum()), "settled": int(ref_j["settled"].sum()),
                    "return_mean": float(ref_j["return"].mean())}, "formats": {}}
     for name in runs:
@@ -325,7 +352,9 @@ def run(args) -> dict:
                  **{f"jax_{n}": np.stack([y[i] for y in reference]) for i, n in enumerate(step.output_names)})
     plans = controller_kind(args.controller).plans
     values = value_parity(cfg, params, observations, args.seed, args.formats) if plans else None
-    loop = closed_loop_parity(step, artifacts, env, args) if args.closed_loop_episodes else None
+    program = (params, dataclasses.asdict(cfg), args.controller, package_versions(),  # what the artifacts are made of
+               IreeTarget.host().flags())
+    loop = closed_loop_parity(step, artifacts, env, args, out, program) if args.closed_loop_episodes else None
     result = {
         "controller": args.controller,
         **({"planner": args.planner, "planner_settings": dataclasses.asdict(cfg.planner)}

@@ -137,7 +137,15 @@ def test_an_exported_controller_runs_the_closed_loop_beside_jax(tmp_path, capsys
     row = loop["formats"]["stablehlo"]
     assert row["ok"] and row["verdict_differs"] == 0 and row["never_part"] == 1
     assert row["return_mean"] == loop["jax"]["return_mean"] > 0 and row["return_relative_difference"] == 0.0
-    assert "closed loop, 1 fresh verdict episodes" in capsys.readouterr().out
+    assert "closed loop, 1 fresh verdict episodes" in capsys.readouterr().out and loop["episodes_read_back"] == 0
+    # every finished episode is on disk: --resume reads both back (bit for bit) instead of running them
+    assert len(list((out / export_cli.CLOSED_LOOP_CACHE).glob("*.npz"))) == 2
+    export_cli.main(["--out", str(out), "--controller", "policy", "--steps", "2", "--formats", "stablehlo",
+                     "--closed-loop-episodes", "1", "--verdict", "tiny", "--no-progress", "--resume"])
+    again = json.loads((out / "results.json").read_text())["closed_loop"]
+    assert "resumed: 2 finished closed-loop episodes" in capsys.readouterr().out and again.pop("episodes_read_back") == 2
+    loop.pop("episodes_read_back")
+    assert again == loop
     with pytest.raises(SystemExit, match="--planner needs --controller plan"):
         export_cli.main(["--out", str(tmp_path / "bad"), "--planner", "light"])
     assert not (tmp_path / "bad").exists()
