@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from compact_jax.tdmpc.config import TDMPCConfig
-from compact_jax.tdmpc.model import TOLD, init_params, matmul_params, rounded_dot_general
+from compact_jax.tdmpc.model import TOLD, init_params, rounded_dot_general
 from compact_jax.tdmpc.planner import elite_indices, init_planner_state, plan, policy_action
 
 CFG = TDMPCConfig.tiny()
@@ -145,45 +145,3 @@ def test_bfloat16_matmuls_round_the_mlps_operands_but_not_the_encoders():
         assert sign * np.mean(actions) > 0.7, (sign, actions)
     with pytest.raises(ValueError, match="matmul"):
         dataclasses.replace(CFG.planner, matmul="float8")
-
-
-def _loop_converts(jaxpr) -> set:
-    """Shapes converted to 16 bits inside the loops (scan bodies) of ``jaxpr``, at any depth."""
-    found = set()
-
-    def walk(jp, in_loop):
-        for e in jp.eqns:
-            if in_loop and e.primitive.name == "convert_element_type" and e.outvars[0].aval.dtype.itemsize == 2:
-                found.add(e.invars[0].aval.shape)
-            for sub in jax.core.jaxprs_in_params(e.params):
-                walk(sub, in_loop or e.primitive.name in ("scan", "while"))
-
-    walk(jaxpr.jaxpr, False)
-    return found
-
-
-def test_a_16_bit_planner_rounds_its_weights_once_before_its_loops():
-    """``matmul_params``: the hidden kernels are rounded before the iterations x horizon loops, to the values every
-    product used to round them to, so each MLP gives the same outputs bit for bit and no hidden kernel is converted
-    inside a loop."""
-    params, obs = init_params(CFG.model, jax.random.key(15)), _obs(jax.random.key(16), ())
-    assert matmul_params(params, "float32") is params
-    for matmul, dtype in (("bfloat16", jnp.bfloat16), ("float16", jnp.float16)):
-        cast = matmul_params(params, matmul)["params"]
-        assert cast["q1"]["Dense_0"]["kernel"].dtype == dtype and cast["q1"]["Dense_0"]["bias"].dtype == dtype
-        assert cast["reward"]["Dense_2"]["kernel"].dtype == jnp.float32 and cast["pi"]["Dense_1"]["bias"].dtype == dtype
-        assert cast["q1"]["LayerNorm_0"]["scale"].dtype == jnp.float32 and cast["encoder"] is params["params"]["encoder"]
-        cfg = CFG.replace(planner=dataclasses.replace(CFG.planner, matmul=matmul))
-        model = TOLD(cfg.model, matmul=matmul)
-        z, a = model.apply(params, obs, method=TOLD.encode), jnp.full((1,), 0.3)
-        for method, args in ((TOLD.next, (z, a)), (TOLD.Q, (z, a)), (TOLD.pi, (z,))):
-            for x, y in zip(jax.tree.leaves(model.apply(params, *args, method=method)),
-                            jax.tree.leaves(model.apply(matmul_params(params, matmul), *args, method=method))):
-                np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-        jaxpr = jax.make_jaxpr(lambda p, o, k: plan(p, o, init_planner_state(cfg), k, cfg))(params, obs,
-                                                                                            jax.random.key(17))
-        kernels = {params["params"][m][d]["kernel"].shape for m in ("dynamics", "reward", "pi", "q1", "q2")
-                   for d in ("Dense_0", "Dense_1")}
-        assert not _loop_converts(jaxpr) & kernels, _loop_converts(jaxpr) & kernels
-    with pytest.raises(ValueError, match="matmul"):
-        matmul_params(params, "float8")

@@ -80,28 +80,6 @@ def _layers(matmul: str) -> tuple[dict, dict]:
     return {"dtype": dtype}, {"dot_general": partial(rounded_dot_general, operand_dtype=dtype)}
 
 
-_MLPS = ("dynamics", "reward", "pi", "q1", "q2")  # what TOLD(matmul=...) runs in 16 bits; the encoder stays float32
-_HIDDEN = ("Dense_0", "Dense_1")  # their hidden layers (Dense_2 is each one's output layer)
-
-
-def matmul_params(variables, matmul: str):
-    """``variables`` with the MLPs' hidden layers (``Dense_0``, ``Dense_1``: kernel and bias) already in ``matmul``'s
-    16-bit type (unchanged for float32): exactly the values ``TOLD(matmul=...)`` rounds them to on every call
-    (``_layers``), rounded once. The planner calls it before its loops, so a rollout of iterations x horizon reads
-    16-bit weights instead of converting each float32 kernel again at every product (on a GPU search: a population
-    of P 512 x 512 kernels per layer and call). The output layers (small, float32 bias added in float32) and the
-    norms stay as they are."""
-    if matmul not in MATMULS:
-        raise ValueError(f"matmul must be one of {MATMULS}, got {matmul!r}")
-    if matmul == "float32":
-        return variables
-    dtype, params = _REDUCED[matmul], dict(variables["params"])
-    for name in _MLPS:
-        params[name] = {layer: ({k: v.astype(dtype) for k, v in leaves.items()} if layer in _HIDDEN else leaves)
-                        for layer, leaves in params[name].items()}
-    return {**variables, "params": params}
-
-
 class Encoder(nn.Module):
     """Pixels (..., H, W, 9) uint8 → latent (..., latent): x/255, 4× (VALID conv, ReLU), flatten, linear.
 

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from compact_jax.tdmpc.config import TDMPCConfig
-from compact_jax.tdmpc.model import TOLD, forward_flops, matmul_params
+from compact_jax.tdmpc.model import TOLD, forward_flops
 
 
 @struct.dataclass
@@ -123,14 +123,13 @@ def plan(
     def encode(o):
         return model.apply(params, o, method=TOLD.encode)
 
-    z = encode(obs)
-    params = matmul_params(params, pc.matmul)  # rounded once, not at each of the loops' products
-
     def step(z, a):
         return model.apply(params, z, a, method=TOLD.next)
 
     def policy(z, k):
         return model.apply(params, z, pc.min_std, k, method=TOLD.pi)
+
+    z = encode(obs)
 
     # Policy trajectories (TD-MPC samples them once per step, with the minimum std).
     def pi_body(zt, k):
