@@ -16,12 +16,14 @@ ray-cast frame not counted. ``--blocks`` (``compact_jax.search.sharding``): one 
 that many; ``scaling`` compares each row with ``blocks = 1`` at the same population.
 
 ``--matmul bfloat16`` (or ``float16``) times the planner's MLPs in 16 bits (``PlannerConfig.matmul``). It is kept only
-where it changes no verdict: ``--verdict-check K`` runs a fixed set of controllers (dense, and uniform pruning of
+where it judges as float32 does: ``--verdict-check K`` runs a fixed set of controllers (dense, and uniform pruning of
 the planner-only groups — dynamics, reward, Q — at 5, 10 and 20 % of TOLD) on K fresh episodes with every
-``--matmul`` and reports whether each episode's V verdict is the same as with float32
-(``verdict_check.keeps_verdicts``; use >= 64 episodes; ``v_verdicts_differ`` counts them, beside the control
-``float32_highest``: float32 with full-precision products, what rounding alone flips), the angle flags (settled at
-the last step) apart: on an already-unstable controller they are chaos, not precision.
+``--matmul`` and beside the control ``float32_highest`` (float32 with every product at full precision), and keeps a
+reduced precision only where its V verdicts are no further from the control's than float32's are
+(``keeps_verdicts``; use >= 64 episodes): on a GPU float32's products are TF32, whose rounding alone flips some
+near-boundary verdicts. ``v_verdicts_differ`` counts the episodes that differ from float32,
+``v_verdicts_differ_from_control`` from the control; the angle flags (settled at the last step) are reported
+apart: on an already-unstable controller they are chaos, not precision.
 Writes ``search_throughput_<platform>[_<controller>].json``.
 """
 
@@ -123,16 +125,31 @@ def verdict_check(problems: dict[str, Problem], episodes: int, seed: int) -> dic
     returns = {m: np.asarray(raw["aggregate"]["return_mean"]).round(1).tolist() for m, raw in judged.items()}
     # The decision is V's verdict (what the search judges by); the angle flags are reported apart: on controllers
     # that are already unstable, where the pole happens to be at the last step is chaos, not precision.
-    agree = {m: verdicts[m]["stable"] == verdicts["float32"]["stable"] for m in problems}
-    flips = {m: int(np.sum(np.asarray(verdicts[m]["stable"]) != np.asarray(verdicts["float32"]["stable"])))
-             for m in verdicts}
+    stable = {m: v["stable"] for m, v in verdicts.items()}
     angle_flags = {m: int(np.sum(np.asarray(verdicts[m]["angle_settled"])
                                  != np.asarray(verdicts["float32"]["angle_settled"]))) for m in verdicts}
     return {"episodes": episodes, "seed_stream": VERIFICATION_STREAM, "groups": names,
             "controllers": ["dense"] + [f"uniform {100 * s:g} %" for s in VERDICT_SPARSITIES],
-            "verdicts": verdicts, "return_mean": returns, "agrees_with_float32": agree,
-            "v_verdicts_differ": flips, "control": CONTROL, "angle_flags_differ": angle_flags,
-            "keeps_verdicts": all(agree.values())}
+            "verdicts": verdicts, "return_mean": returns,
+            "agrees_with_float32": {m: stable[m] == stable["float32"] for m in problems},
+            "v_verdicts_differ": differing(stable, "float32"), "control": CONTROL,
+            "v_verdicts_differ_from_control": differing(stable, CONTROL), "angle_flags_differ": angle_flags,
+            "keeps_verdicts": keeps_verdicts(stable)}
+
+
+def differing(stable: dict[str, list], reference: str) -> dict[str, int]:
+    """Per precision, the episodes whose V verdict differs from ``reference``'s."""
+    return {m: int(np.sum(np.asarray(v) != np.asarray(stable[reference]))) for m, v in stable.items()}
+
+
+def keeps_verdicts(stable: dict[str, list]) -> bool:
+    """Whether every reduced precision in ``stable`` (precision -> per-episode V verdicts, with ``"float32"`` and
+    the control) judges as well as the search's own float32: no further from the control's verdicts — every product
+    at full float32 precision, the most exact arithmetic here — than float32 is. On a GPU float32 is TF32, whose
+    rounding alone flips near-boundary episodes, so "identical to float32" would hold a 16-bit mode to a standard
+    float32 itself misses; on a CPU the control *is* float32 and the rule asks for identical verdicts."""
+    floor = differing(stable, CONTROL)
+    return all(n <= floor["float32"] for m, n in floor.items() if m not in ("float32", CONTROL))
 
 
 def run(args):
@@ -191,10 +208,10 @@ def run(args):
         print(f"verdict check ({check['episodes']} episodes of {', '.join(check['controllers'])}): "
               + ", ".join(f"{m} V verdicts {'agree' if a else 'DIFFER'} (angle flags differ on "
                           f"{check['angle_flags_differ'][m]})" for m, a in check["agrees_with_float32"].items())
-              + f" -> {'keep' if check['keeps_verdicts'] else 'do not use'} the reduced precision; V verdicts "
-              "that differ from float32's: " + ", ".join(f"{m} {n}" for m, n in check["v_verdicts_differ"].items()
-                                                          if m != "float32")
-              + f" (of {check['episodes'] * len(check['controllers'])}; {CONTROL}: float32's own rounding floor)")
+              + f"; V verdicts that differ from {CONTROL}'s (every product at full float32 precision): "
+              + ", ".join(f"{m} {n}" for m, n in check["v_verdicts_differ_from_control"].items() if m != CONTROL)
+              + f" of {check['episodes'] * len(check['controllers'])} -> "
+              + f"{'keep' if check['keeps_verdicts'] else 'do not use'} the reduced precision")
     print(f"wrote {path}")
     return result
 
