@@ -67,7 +67,7 @@ class Settings:
     back_off_resolution: float = 0.01
     verdict: VerdictConfig = VerdictConfig()
     round_kept: int = 16
-    round_groups: tuple[str, ...] = ("encoder/Conv_*",)
+    round_groups: tuple[str, ...] | None = None  # None: the controller's (ControllerKind.round_groups)
     rounds: int = 1
     finetune: FinetuneConfig | None = None
     latency_budget_ms: float | None = None
@@ -75,6 +75,10 @@ class Settings:
     time_budget: float | None = None
     started: float | None = None
     progress: bool = True
+
+    def __post_init__(self):
+        if self.round_groups is None:
+            object.__setattr__(self, "round_groups", tuple(controller_kind(self.controller).round_groups))
 
     @property
     def finetune_steps(self) -> int:
