@@ -256,8 +256,9 @@ def closed_loop_parity(step, artifacts: dict, env, args, out: Path, program: tup
 
     Each finished episode is stored (``OUT/closed_loop_episodes/``, ``search.cache.TraceCache``) under the digest
     of what determines it: the format, the ``program`` it was exported from (params, config, controller, and the
-    exporters' and runtimes' versions), the threads, the start, push, keys and length, and V. Under the full planner an episode is minutes of CPU, so
-    ``--resume`` reads the finished ones back bit for bit and runs the rest; a fresh run clears the folder."""
+    exporters' and runtimes' versions), the threads, the start, push, keys and length, and V. Under the full
+    planner an episode is minutes of CPU, so ``--resume`` reads the finished ones back bit for bit and runs the
+    rest; a fresh run clears the folder."""
     dense = default_checkpoint_path() if args.dense is None else Path(args.dense)
     ref_cfg, ref = load_agent(dense)
     lyap_cfg, v_variables, meta = load_lyapunov(lyapunov_path(dense), ref_params=ref)
