@@ -26,8 +26,9 @@ Parity that means deployment (``--closed-loop-episodes K``, ``compact_jax.deploy
 step runs as the env's controller on K fresh verdict episodes beside JAX's, and the run passes when each format
 gives the same per-episode verdict (certified, settled) on every episode and a mean return within
 ``--return-tolerance`` of JAX's; ``results.json["closed_loop"]`` also says where the actions first part (> 1e-3)
-and how far apart they were before. For the planner this replaces the per-step bound as the pass/fail test (the
-per-step numbers are still reported); the policy keeps both.
+and how far apart they were before, and for each episode whose verdict differs (``differing_episodes``) which part
+of the certificate failed on each side and V's largest rise beside the tolerance τ. For the planner this replaces
+the per-step bound as the pass/fail test (the per-step numbers are still reported); the policy keeps both.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ from compact_jax.deploy.runtimes import load_controller_model, package_versions
 from compact_jax.io import atomic_savez, atomic_write_bytes, atomic_write_json, atomic_write_text
 from compact_jax.lyapunov.closed_loop import v_features, verdict_starts
 from compact_jax.lyapunov.io import load_criteria, load_lyapunov, lyapunov_path
-from compact_jax.lyapunov.verdict import VerdictConfig, episode_verdict
+from compact_jax.lyapunov.verdict import VERDICT_PARTS, VerdictConfig, episode_verdict
 from compact_jax.presets import from_preset, preset_names
 from compact_jax.search.cache import TraceCache, cached
 from compact_jax.search.planners import PLANNERS, planner_config
@@ -307,9 +308,11 @@ def closed_loop_parity(step, artifacts: dict, env, args, out: Path, program: tup
         j = judged[name]
         rel = abs(float(j["return"].mean()) - out["jax"]["return_mean"]) / max(abs(out["jax"]["return_mean"]), 1e-9)
         parted = [first_divergence(actions[name][i], actions["jax"][i], 1e-3) for i in range(len(keys))]
+        differing = verdict_differences(ref_j, j, criteria.rise_tol)
         out["formats"][name] = {
             "certified": int(j["certified"].sum()), "settled": int(j["settled"].sum()),
-            "verdict_differs": int(np.sum((j["certified"] != ref_j["certified"]) | (j["settled"] != ref_j["settled"]))),
+            "verdict_differs": len(differing),
+            "differing_episodes": differing,
             "return_mean": float(j["return"].mean()), "return_relative_difference": rel,
             "episode_return_max_abs_difference": float(np.max(np.abs(j["return"] - ref_j["return"]))),
             "first_step_actions_part": parted,
@@ -320,6 +323,21 @@ def closed_loop_parity(step, artifacts: dict, env, args, out: Path, program: tup
         }
         out["formats"][name]["ok"] = out["formats"][name]["verdict_differs"] == 0 and rel <= args.return_tolerance
     return out
+
+
+def verdict_differences(reference: dict, other: dict, rise_tol: float) -> list[dict]:
+    """The episodes whose verdict (certified, settled) differs between two ``episode_verdict``s (JAX's and a
+    runtime's), each side with the parts of the certificate that failed and V's largest rise beside the verdict's
+    tolerance τ (``rise_tol``): a flip where one trajectory's V climbs to just under τ and the other's just past
+    it is the verdict's own sensitivity to rounding, not a broken export."""
+    def side(judged, i):
+        return {"certified": bool(judged["certified"][i]), "settled": bool(judged["settled"][i]),
+                "failed": [k for k in VERDICT_PARTS if not judged[k][i]], "max_rise": float(judged["max_rise"][i])}
+
+    differs = ((np.asarray(reference["certified"]) != np.asarray(other["certified"]))
+               | (np.asarray(reference["settled"]) != np.asarray(other["settled"])))
+    return [{"episode": int(i), "rise_tol": float(rise_tol), "jax": side(reference, i), "runtime": side(other, i)}
+            for i in np.flatnonzero(differs)]
 
 
 def run(args) -> dict:
@@ -397,6 +415,11 @@ def run(args) -> dict:
             print(f"  {fmt:<14} certified {r['certified']}, verdict differs on {r['verdict_differs']}, return "
                   f"{r['return_mean']:.1f} ({100 * r['return_relative_difference']:.2f} % off), actions never part "
                   f"on {r['never_part']}/{loop['episodes']} -> {'ok' if r['ok'] else 'FAIL'}")
+            for d in r["differing_episodes"]:  # which part of the certificate each side failed, V's rise beside τ
+                print(f"    episode {d['episode']}: " + "; ".join(
+                    f"{who} {'certified' if e['certified'] else 'rejected (' + ', '.join(e['failed']) + ')'}, "
+                    f"max rise {e['max_rise']:.2f}" for who, e in (("jax", d["jax"]), (fmt, d["runtime"])))
+                      + f" (tau {d['rise_tol']:.2f})")
     print(f"wrote {out / 'results.json'}")
     # a planning controller is judged by its behaviour in the loop where that was run (module docstring)
     failed = [f for f, r in report.items() if r.get("parity_ok") is False and not (plans and loop is not None)]

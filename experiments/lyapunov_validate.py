@@ -69,7 +69,7 @@ from compact_jax.lyapunov.data import equilibrium_latents
 from compact_jax.lyapunov.io import load_criteria, load_lyapunov, lyapunov_path
 from compact_jax.lyapunov.metrics import accepting_set_tightness, spearman_v_vs_steps_to_settle, to_python
 from compact_jax.lyapunov.model import lyapunov_value
-from compact_jax.lyapunov.verdict import VerdictConfig, episode_verdict, rate
+from compact_jax.lyapunov.verdict import VERDICT_PARTS, VerdictConfig, episode_verdict, rate
 from compact_jax.presets import from_preset, preset_names
 from compact_jax.tdmpc.checkpoint import load_agent
 from compact_jax.tdmpc.controller import CONTROLLERS, controller_kind
@@ -309,8 +309,7 @@ def _row(name, kind, trace, criteria, verdict, task_steps, finite_params, sparsi
         "contraction_median": _median(pe["contraction"]),
         "local_radius_median": _median(pe["local_radius"]),
         "return_mean": float(np.mean(pe["return"])),
-        "failed_parts": {k: int(np.sum(~np.asarray(pe[k], bool))) for k in
-                         ("finite", "earns", "v_held", "v_recovered", "contracts")},
+        "failed_parts": {k: int(np.sum(~np.asarray(pe[k], bool))) for k in VERDICT_PARTS},
         "spearman_v_vs_steps_to_settle": spearman_v_vs_steps_to_settle(trace["v"][:, :task_steps + 1],
                                                                        trace["angle"][:, :task_steps + 1]),
         "violations": int(np.sum(pe["violations"])),

@@ -149,3 +149,31 @@ def test_an_exported_controller_runs_the_closed_loop_beside_jax(tmp_path, capsys
     with pytest.raises(SystemExit, match="--planner needs --controller plan"):
         export_cli.main(["--out", str(tmp_path / "bad"), "--planner", "light"])
     assert not (tmp_path / "bad").exists()
+
+
+def test_a_closed_loop_verdict_flip_says_which_part_failed_on_each_side():
+    """``verdict_differences``: only the episodes whose verdict differs are listed, each side with the parts of the
+    certificate it failed and V's largest rise beside τ (the verdicts are ``episode_verdict`` of real traces: a
+    V that climbs past τ on one runtime's trajectory and stays under it on the other's)."""
+    from compact_jax.lyapunov.metrics import StabilityCriteria
+    from compact_jax.lyapunov.verdict import VerdictConfig, episode_verdict
+
+    verdict = VerdictConfig(hold_steps=10, recover_steps=25, contraction_window=5)
+    task, criteria = 20, StabilityCriteria(band=0.5, final=0.5, rise_tol=1.0, hold=5)
+    length = verdict.length(task)
+    t = np.arange(length + 1, dtype=np.float32)
+    v = np.tile(np.maximum(4.0 - 0.5 * t, 0.1), (3, 1))
+    v[1, 3] += 1.6  # 4.1 after 3.0: a rise of 1.1 above its running minimum, past tau = 1
+    v[2, 3] += 0.9  # 3.4 after 3.0: a rise of 0.4, under tau
+    angle, velocity = np.zeros_like(v), np.zeros_like(v)
+    reward = np.ones((3, length), np.float32)
+    invalid = np.zeros((3, length), bool)
+    jax_side = episode_verdict(v[[0, 2, 2]], angle[:3], velocity[:3], reward, invalid, criteria, verdict, task)
+    runtime = episode_verdict(v[[0, 1, 2]], angle[:3], velocity[:3], reward, invalid, criteria, verdict, task)
+    assert jax_side["certified"].tolist() == [True, True, True] and runtime["certified"].tolist() == [True, False, True]
+    flips = export_cli.verdict_differences(jax_side, runtime, criteria.rise_tol)
+    assert [d["episode"] for d in flips] == [1]
+    (flip,) = flips
+    assert flip["jax"] == {"certified": True, "settled": True, "failed": [], "max_rise": pytest.approx(0.4)}
+    assert flip["runtime"]["failed"] == ["v_held"] and flip["runtime"]["max_rise"] == pytest.approx(1.1)
+    assert flip["rise_tol"] == 1.0 and export_cli.verdict_differences(jax_side, jax_side, 1.0) == []

@@ -55,6 +55,8 @@ from compact_jax.lyapunov.metrics import StabilityCriteria, episode_metrics
 from compact_jax.presets import preset
 
 UPRIGHT_DEG = 8.0  # the task's upright band (dm_control's), the physical truth's tolerance
+# The parts of ``episode_verdict``'s certificate, each of which must hold (what a rejection reports as failed).
+VERDICT_PARTS = ("finite", "earns", "v_held", "v_recovered", "contracts")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -267,8 +269,7 @@ def summary(per_episode: dict[str, np.ndarray], confidence: float = 0.95, on: np
         "settled": rate(int(np.sum(m["settled"])), n, confidence),
         "return_mean": float(np.mean(m["return"])) if n else None,
         "local_radius_median": _finite_median(m["local_radius"]),
-        "failed_parts": {k: int(np.sum(~np.asarray(m[k], bool))) for k in
-                         ("finite", "earns", "v_held", "v_recovered", "contracts")},
+        "failed_parts": {k: int(np.sum(~np.asarray(m[k], bool))) for k in VERDICT_PARTS},
     }
     if on is not None:
         on = np.asarray(on, bool)
