@@ -27,7 +27,7 @@ step runs as the env's controller on K fresh verdict episodes beside JAX's, and 
 gives the same per-episode verdict (certified, settled) on every episode and a mean return within
 ``--return-tolerance`` of JAX's; ``results.json["closed_loop"]`` also says where the actions first part (> 1e-3)
 and how far apart they were before, and for each episode whose verdict differs (``differing_episodes``) which part
-of the certificate failed on each side and V's largest rise beside the tolerance τ. For the planner this replaces
+of the certificate failed on each side, V's largest rise and the step it settles at. For the planner this replaces
 the per-step bound as the pass/fail test (the per-step numbers are still reported); the policy keeps both.
 """
 
@@ -308,7 +308,8 @@ def closed_loop_parity(step, artifacts: dict, env, args, out: Path, program: tup
         j = judged[name]
         rel = abs(float(j["return"].mean()) - out["jax"]["return_mean"]) / max(abs(out["jax"]["return_mean"]), 1e-9)
         parted = [first_divergence(actions[name][i], actions["jax"][i], 1e-3) for i in range(len(keys))]
-        differing = verdict_differences(ref_j, j, criteria.rise_tol)
+        differing = verdict_differences(ref_j, j, criteria.rise_tol,
+                                        verdict.kick_step(task) + 1 - verdict.hold_steps)
         out["formats"][name] = {
             "certified": int(j["certified"].sum()), "settled": int(j["settled"].sum()),
             "verdict_differs": len(differing),
@@ -325,19 +326,21 @@ def closed_loop_parity(step, artifacts: dict, env, args, out: Path, program: tup
     return out
 
 
-def verdict_differences(reference: dict, other: dict, rise_tol: float) -> list[dict]:
+def verdict_differences(reference: dict, other: dict, rise_tol: float, settle_by: int) -> list[dict]:
     """The episodes whose verdict (certified, settled) differs between two ``episode_verdict``s (JAX's and a
-    runtime's), each side with the parts of the certificate that failed and V's largest rise beside the verdict's
-    tolerance τ (``rise_tol``): a flip where one trajectory's V climbs to just under τ and the other's just past
-    it is the verdict's own sensitivity to rounding, not a broken export."""
+    runtime's), each side with the parts of the certificate that failed, V's largest rise (beside the tolerance τ,
+    ``rise_tol``) and the step from which V stays in the band before the push (beside ``settle_by``, the last step
+    the hold phase allows): where both sides' numbers sit at a threshold, the flip is the verdict's own sensitivity
+    to rounding, not a broken export."""
     def side(judged, i):
         return {"certified": bool(judged["certified"][i]), "settled": bool(judged["settled"][i]),
-                "failed": [k for k in VERDICT_PARTS if not judged[k][i]], "max_rise": float(judged["max_rise"][i])}
+                "failed": [k for k in VERDICT_PARTS if not judged[k][i]], "max_rise": float(judged["max_rise"][i]),
+                "violations": int(judged["violations"][i]), "settle_step": int(judged["settle_step"][i])}
 
     differs = ((np.asarray(reference["certified"]) != np.asarray(other["certified"]))
                | (np.asarray(reference["settled"]) != np.asarray(other["settled"])))
-    return [{"episode": int(i), "rise_tol": float(rise_tol), "jax": side(reference, i), "runtime": side(other, i)}
-            for i in np.flatnonzero(differs)]
+    return [{"episode": int(i), "rise_tol": float(rise_tol), "settle_by": int(settle_by), "jax": side(reference, i),
+             "runtime": side(other, i)} for i in np.flatnonzero(differs)]
 
 
 def run(args) -> dict:
@@ -415,11 +418,12 @@ def run(args) -> dict:
             print(f"  {fmt:<14} certified {r['certified']}, verdict differs on {r['verdict_differs']}, return "
                   f"{r['return_mean']:.1f} ({100 * r['return_relative_difference']:.2f} % off), actions never part "
                   f"on {r['never_part']}/{loop['episodes']} -> {'ok' if r['ok'] else 'FAIL'}")
-            for d in r["differing_episodes"]:  # which part of the certificate each side failed, V's rise beside τ
+            for d in r["differing_episodes"]:  # which part of the certificate each side failed, and by how much
                 print(f"    episode {d['episode']}: " + "; ".join(
                     f"{who} {'certified' if e['certified'] else 'rejected (' + ', '.join(e['failed']) + ')'}, "
-                    f"max rise {e['max_rise']:.2f}" for who, e in (("jax", d["jax"]), (fmt, d["runtime"])))
-                      + f" (tau {d['rise_tol']:.2f})")
+                    f"max rise {e['max_rise']:.2f}, V in band from step {e['settle_step']}"
+                    for who, e in (("jax", d["jax"]), (fmt, d["runtime"])))
+                      + f" (tau {d['rise_tol']:.2f}, in band by step {d['settle_by']})")
     print(f"wrote {out / 'results.json'}")
     # a planning controller is judged by its behaviour in the loop where that was run (module docstring)
     failed = [f for f, r in report.items() if r.get("parity_ok") is False and not (plans and loop is not None)]
