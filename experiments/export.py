@@ -308,8 +308,7 @@ def closed_loop_parity(step, artifacts: dict, env, args, out: Path, program: tup
         j = judged[name]
         rel = abs(float(j["return"].mean()) - out["jax"]["return_mean"]) / max(abs(out["jax"]["return_mean"]), 1e-9)
         parted = [first_divergence(actions[name][i], actions["jax"][i], 1e-3) for i in range(len(keys))]
-        differing = verdict_differences(ref_j, j, criteria.rise_tol,
-                                        verdict.kick_step(task) + 1 - verdict.hold_steps)
+        differing = verdict_differences(ref_j, j, criteria.rise_tol, verdict.settle_by(task))
         out["formats"][name] = {
             "certified": int(j["certified"].sum()), "settled": int(j["settled"].sum()),
             "verdict_differs": len(differing),

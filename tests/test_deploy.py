@@ -171,11 +171,11 @@ def test_a_closed_loop_verdict_flip_says_which_part_failed_on_each_side():
     jax_side = episode_verdict(v[[0, 2, 2]], angle[:3], velocity[:3], reward, invalid, criteria, verdict, task)
     runtime = episode_verdict(v[[0, 1, 2]], angle[:3], velocity[:3], reward, invalid, criteria, verdict, task)
     assert jax_side["certified"].tolist() == [True, True, True] and runtime["certified"].tolist() == [True, False, True]
-    flips = export_cli.verdict_differences(jax_side, runtime, criteria.rise_tol, verdict.kick_step(task) + 1 - 10)
+    flips = export_cli.verdict_differences(jax_side, runtime, criteria.rise_tol, verdict.settle_by(task))
     assert [d["episode"] for d in flips] == [1]
     (flip,) = flips
     assert flip["jax"] == {"certified": True, "settled": True, "failed": [], "max_rise": pytest.approx(0.4),
                            "violations": 0, "settle_step": 7}  # 4 - 0.5 t is in the band (<= 0.5) from t = 7 on
     assert flip["runtime"]["failed"] == ["v_held"] and flip["runtime"]["max_rise"] == pytest.approx(1.1)
-    assert flip["runtime"]["violations"] == 1 and flip["settle_by"] == verdict.kick_step(task) + 1 - 10
+    assert flip["runtime"]["violations"] == 1 and flip["settle_by"] == task + 1 == 21
     assert flip["rise_tol"] == 1.0 and export_cli.verdict_differences(jax_side, jax_side, 1.0, 21) == []

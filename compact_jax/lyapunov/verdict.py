@@ -113,6 +113,11 @@ class VerdictConfig:
     def kick_step(self, task_steps: int) -> int:
         return task_steps + self.hold_steps
 
+    def settle_by(self, task_steps: int) -> int:
+        """The latest step from which V may stay in the band for the hold phase to pass (``episode_verdict``'s
+        ``v_held``: its ``kick_step + 1`` states must end with ``hold_steps`` in the band)."""
+        return self.kick_step(task_steps) + 1 - self.hold_steps
+
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["margin_kicks"] = list(self.margin_kicks)
