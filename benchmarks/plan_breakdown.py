@@ -6,13 +6,15 @@
 Issue 25 asks the dense planner (``tdmpc.planner.plan``, batch 1) for ≤ 1.0 × the latency of TD-MPC's PyTorch
 eager planner and ≤ 1.6 × the machine's FLOP floor (``benchmarks.latency`` measures both in one run), and a pruned
 planner for a speed-up that tracks its FLOP cut. Nearly all of the dense plan's FLOPs are the hidden products of
-the rolled-out MLPs, ``S × w × w`` for the ``S = num_samples + num_pi_trajs`` sequences, so this measures
+the rolled-out MLPs, ``S × w × w`` for the ``S = num_samples`` sampled sequences each iteration rolls out (the
+``num_pi_trajs`` policy sequences are rolled out once per plan), so this measures
 
 - ``gemm``: the best GFLOP/s of one ``S × w × w`` product for each ``--widths`` in XLA (20 chained products per
   call, so the dispatch is amortised) and in PyTorch (where installed), on the same threads;
 - ``parts``: the planner's pieces at the agent's widths, each jitted alone and run ``iterations`` times as MPPI
-  runs them — the latent rollout (``horizon`` × (dynamics + reward)) of all sequences, the same rollout with only
-  its matrix products (no biases, no ELUs), the terminal value (π + Q1 + Q2), one encoder pass — and the whole
+  runs them — the latent rollout (``horizon`` × (dynamics + reward)) of the sampled sequences, the same rollout
+  with only its matrix products (no biases, no ELUs), the terminal value (π + Q1 + Q2) of all
+  ``num_samples + num_pi_trajs`` sequences, one encoder pass — and the whole
   ``plan`` (fastest call, milliseconds); ``fixed_costs`` turns them into the fractions of the plan that shrink
   with pruned MLP widths and those that do not (``benchmarks.latency`` reports them for every planner it times);
 - ``bound``: the plan's FLOPs at XLA's best product rate, i.e. its latency if everything else were free,
@@ -75,9 +77,10 @@ def gemm_rates(rows: int, widths: list[int], reps: int, threads: int, seed: int)
 def plan_parts(cfg, params, reps: int, seed: int) -> dict:
     """Milliseconds per plan call of each piece of the planner (see the module docstring)."""
     pc, model = cfg.planner, TOLD(cfg.model)
-    n = pc.num_samples + pc.num_pi_trajs
+    n = pc.num_samples  # rolled out per iteration; the terminal value reads these and the policy's sequences
     rng = np.random.default_rng(seed)
-    z = jnp.asarray(rng.standard_normal((n, cfg.model.width("encoder/Dense_0"))).astype(np.float32))
+    latent = cfg.model.width("encoder/Dense_0")
+    z = jnp.asarray(rng.standard_normal((n + pc.num_pi_trajs, latent)).astype(np.float32))
     a = jnp.asarray(rng.uniform(-1, 1, (pc.horizon, n, cfg.model.action_dim)).astype(np.float32))
     p = params["params"]
 
@@ -87,7 +90,7 @@ def plan_parts(cfg, params, reps: int, seed: int) -> dict:
             zt, r = model.apply(params, zt, act, method=TOLD.next)
             return (zt, ret + r), None
 
-        return jax.lax.scan(step, (zs, jnp.zeros(n)), actions)[0]
+        return jax.lax.scan(step, (zs[:n], jnp.zeros(n)), actions)[0]
 
     def products_only(zs, actions):
         def mlp(name, x):
@@ -100,7 +103,7 @@ def plan_parts(cfg, params, reps: int, seed: int) -> dict:
             za = jnp.concatenate([zt, act], -1)
             return (mlp("dynamics", za), ret + mlp("reward", za)[:, 0]), None
 
-        return jax.lax.scan(step, (zs, jnp.zeros(n)), actions)[0]
+        return jax.lax.scan(step, (zs[:n], jnp.zeros(n)), actions)[0]
 
     def terminal(zs, actions):
         q1, q2 = model.apply(params, zs, model.apply(params, zs, method=TOLD.pi), method=TOLD.Q)
@@ -158,7 +161,7 @@ def run(args) -> dict:
     if any(w < 1 for w in args.widths):
         raise ValueError(f"--widths must be >= 1, got {args.widths}")
     cfg, params = load_agent(args.checkpoint)
-    rows = cfg.planner.num_samples + cfg.planner.num_pi_trajs
+    rows = cfg.planner.num_samples
     width = cfg.model.width("dynamics/Dense_1")
     widths = sorted(set(args.widths) | {width}, reverse=True)
     gemm = gemm_rates(rows, widths, args.reps, args.threads, args.seed)

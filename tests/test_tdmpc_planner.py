@@ -145,3 +145,52 @@ def test_bfloat16_matmuls_round_the_mlps_operands_but_not_the_encoders():
         assert sign * np.mean(actions) > 0.7, (sign, actions)
     with pytest.raises(ValueError, match="matmul"):
         dataclasses.replace(CFG.planner, matmul="float8")
+
+
+def _plan_recomputing_policy_sequences(params, obs, key, cfg):
+    """TD-MPC's own loop (first step of an episode, no exploration): every iteration rolls out all
+    ``num_samples + num_pi_trajs`` sequences again, the policy's included."""
+    from compact_jax.tdmpc.planner import sequence_values
+
+    pc, model = cfg.planner, TOLD(cfg.model)
+    n, h, adim = pc.num_samples, pc.horizon, cfg.model.action_dim
+    k_pi, k_iters, k_pick, _ = jax.random.split(key, 4)
+    z = model.apply(params, obs, method=TOLD.encode)
+
+    def pi_body(zt, k):
+        a = model.apply(params, zt, pc.min_std, k, method=TOLD.pi)
+        return model.apply(params, zt, a, method=TOLD.next)[0], a
+
+    _, pi_actions = jax.lax.scan(pi_body, jnp.broadcast_to(z, (pc.num_pi_trajs, z.shape[-1])),
+                                 jax.random.split(k_pi, h))
+    mean, std = jnp.zeros((h, adim)), jnp.full((h, adim), pc.max_std)
+    for k in jax.random.split(k_iters, pc.iterations):
+        k_sample, k_value = jax.random.split(k)
+        actions = jnp.clip(mean[:, None] + std[:, None] * jax.random.normal(k_sample, (h, n, adim)), -1.0, 1.0)
+        actions = jnp.concatenate([actions, pi_actions], axis=1)
+        value = jnp.nan_to_num(sequence_values(params, z, actions, k_value, cfg), nan=0.0)
+        idx = elite_indices(value, pc.num_elites)
+        score = jnp.exp(pc.temperature * (value[idx] - value[idx].max()))
+        score = score / score.sum()
+        w, elites = score[None, :, None], actions[:, idx]
+        new_mean = jnp.sum(w * elites, axis=1) / (score.sum() + 1e-9)
+        std = jnp.clip(jnp.sqrt(jnp.sum(w * (elites - new_mean[:, None]) ** 2, axis=1) / (score.sum() + 1e-9)),
+                       pc.min_std, pc.max_std)
+        mean = pc.momentum * mean + (1.0 - pc.momentum) * new_mean
+    return elites[0, jax.random.categorical(k_pick, jnp.log(score))], mean
+
+
+def test_the_policy_sequences_rolled_out_once_plan_as_recomputing_them_each_iteration():
+    """``plan`` rolls the policy's sequences through the latent dynamics once per plan, not once per iteration
+    (their actions and start are the same in every iteration): it must plan what TD-MPC's loop plans."""
+    # every sequence an elite, so each one's value moves the planning mean; reward and Q made non-zero
+    cfg = CFG.replace(planner=dataclasses.replace(CFG.planner, num_elites=CFG.planner.num_samples
+                                                  + CFG.planner.num_pi_trajs))
+    params = init_params(cfg.model, jax.random.key(21))
+    params = jax.tree.map(lambda x: x + 0.3 * jax.random.normal(jax.random.key(22), x.shape), params)
+    for i in range(3):
+        obs, key = _obs(jax.random.key(30 + i)), jax.random.key(40 + i)
+        action, state = plan(params, obs, init_planner_state(cfg), key, cfg)
+        want_action, want_mean = _plan_recomputing_policy_sequences(params, obs, key, cfg)
+        np.testing.assert_allclose(np.asarray(state.mean), np.asarray(want_mean), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(action), np.asarray(want_action), rtol=1e-5, atol=1e-6)

@@ -6,7 +6,8 @@
     V = Σ_{t<H} γ^t R(z_t, a_t) + γ^H min(Q1, Q2)(z_H, π(z_H))                      (Hansen et al. 2022, Eq. 6)
 
 and refits the sampling distribution to the ``num_elites`` best with weights exp(τ·(V − V_max)) for
-``iterations`` rounds (mean with momentum, std clamped to [min_std, max_std]). The executed action is the first
+``iterations`` rounds (mean with momentum, std clamped to [min_std, max_std]). The policy sequences' latent
+rollout is the same in every round, so it is made once per plan. The executed action is the first
 action of one elite drawn by weight — inside the graph (``jax.random.categorical``), so nothing syncs with the host;
 the elites are kept in sample order (``elite_indices``), so a rounding difference between runtimes does not change
 which one a key draws.
@@ -51,22 +52,36 @@ def init_planner_state(cfg: TDMPCConfig, batch_shape: tuple[int, ...] = ()) -> P
     )
 
 
-def sequence_values(params, z: jax.Array, actions: jax.Array, key: jax.Array, cfg: TDMPCConfig) -> jax.Array:
-    """Eq. 6 for each of the ``actions.shape[1]`` sequences ``actions`` (horizon, sequences, action_dim), all
-    starting from the latent ``z``; the terminal action is π's with ``min_std`` noise from ``key`` (TD-MPC)."""
+def latent_rollout(params, zs: jax.Array, actions: jax.Array, cfg: TDMPCConfig
+                   ) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The first part of Eq. 6: ``actions`` (horizon, sequences, action_dim) rolled through the latent dynamics from
+    ``zs`` (sequences, latent): ``(z_H, Σ_{t<H} γ^t R(z_t, a_t), γ^H)``."""
     pc = cfg.planner
     model = TOLD(cfg.model, matmul=pc.matmul)
-    zs = jnp.broadcast_to(z, (actions.shape[1], z.shape[-1]))
 
     def body(carry, a):
         zt, ret, disc = carry
         zt, r = model.apply(params, zt, a, method=TOLD.next)
         return (zt, ret + disc * r, disc * pc.discount), None
 
-    init = (zs, jnp.zeros(actions.shape[1]), jnp.ones(()))
-    (zh, ret, disc), _ = jax.lax.scan(body, init, actions)
+    init = (zs, jnp.zeros(zs.shape[0]), jnp.ones(()))
+    return jax.lax.scan(body, init, actions)[0]
+
+
+def terminal_values(params, zh: jax.Array, key: jax.Array, cfg: TDMPCConfig) -> jax.Array:
+    """The last term of Eq. 6 without its discount: ``min(Q1, Q2)(z_H, π(z_H))`` for each latent of ``zh``, π's
+    action with ``min_std`` noise from ``key`` (TD-MPC)."""
+    pc = cfg.planner
+    model = TOLD(cfg.model, matmul=pc.matmul)
     q1, q2 = model.apply(params, zh, model.apply(params, zh, pc.min_std, key, method=TOLD.pi), method=TOLD.Q)
-    return ret + disc * jnp.minimum(q1, q2)
+    return jnp.minimum(q1, q2)
+
+
+def sequence_values(params, z: jax.Array, actions: jax.Array, key: jax.Array, cfg: TDMPCConfig) -> jax.Array:
+    """Eq. 6 for each of the ``actions.shape[1]`` sequences ``actions`` (horizon, sequences, action_dim), all
+    starting from the latent ``z``; the terminal action is π's with ``min_std`` noise from ``key`` (TD-MPC)."""
+    zh, ret, disc = latent_rollout(params, jnp.broadcast_to(z, (actions.shape[1], z.shape[-1])), actions, cfg)
+    return ret + disc * terminal_values(params, zh, key, cfg)
 
 
 def elite_indices(value: jax.Array, num_elites: int) -> jax.Array:
@@ -131,15 +146,18 @@ def plan(
 
     z = encode(obs)
 
-    # Policy trajectories (TD-MPC samples them once per step, with the minimum std).
-    def pi_body(zt, k):
+    # Policy trajectories (TD-MPC samples them once per step, with the minimum std). Their latent rollout is the
+    # same in every iteration (same z, same actions), so it is made once, here, where the actions are drawn; only
+    # the terminal value (π's noisy action at z_H) is drawn again per iteration. TD-MPC's numbers, 25 of the 537
+    # rolled-out rows fewer per iteration.
+    def pi_body(carry, k):
+        zt, ret, disc = carry
         a = policy(zt, k)
-        return step(zt, a)[0], a
+        zt, r = step(zt, a)
+        return (zt, ret + disc * r, disc * pc.discount), a
 
-    if n_pi > 0:
-        _, pi_actions = jax.lax.scan(pi_body, jnp.broadcast_to(z, (n_pi, z.shape[-1])), jax.random.split(k_pi, h))
-    else:
-        pi_actions = jnp.zeros((h, 0, adim))
+    pi_init = (jnp.broadcast_to(z, (n_pi, z.shape[-1])), jnp.zeros(n_pi), jnp.ones(()))
+    (pi_zh, pi_ret, _), pi_actions = jax.lax.scan(pi_body, pi_init, jax.random.split(k_pi, h))
 
     shifted = jnp.concatenate([state.mean[1:h], jnp.zeros((1, adim))], axis=0)
     mean0 = jnp.where(state.first, jnp.zeros_like(shifted), shifted)
@@ -150,8 +168,10 @@ def plan(
         k_sample, k_value = jax.random.split(k)
         noise = jax.random.normal(k_sample, (h, n, adim))
         actions = jnp.clip(mean[:, None] + std[:, None] * noise, -1.0, 1.0)
+        zh, ret, disc = latent_rollout(params, jnp.broadcast_to(z, (n, z.shape[-1])), actions, cfg)
+        zh, ret = jnp.concatenate([zh, pi_zh]), jnp.concatenate([ret, pi_ret])
         actions = jnp.concatenate([actions, pi_actions], axis=1)
-        value = jnp.nan_to_num(sequence_values(params, z, actions, k_value, cfg), nan=0.0)
+        value = jnp.nan_to_num(ret + disc * terminal_values(params, zh, k_value, cfg), nan=0.0)
         elite_idx = elite_indices(value, pc.num_elites)
         elite_value = value[elite_idx]
         elite_actions = actions[:, elite_idx]  # (h, elites, adim)
@@ -187,12 +207,13 @@ def policy_action(params, obs: jax.Array, cfg: TDMPCConfig) -> jax.Array:
 def plan_flops(cfg: TDMPCConfig, horizon: int | None = None) -> int:
     """Analytic FLOPs of one ``plan`` call (matrix products only; see ``model.forward_flops``).
 
-    One encoder pass; the policy rollout (``num_pi_trajs`` × horizon × (pi + dynamics)); then per iteration, for
-    every one of the ``num_samples + num_pi_trajs`` sequences, horizon × (dynamics + reward) plus the terminal
-    pi + Q1 + Q2.
+    One encoder pass; the policy rollout (``num_pi_trajs`` × horizon × (pi + dynamics + reward)), once per plan;
+    then per iteration the ``num_samples`` sampled sequences' rollouts (horizon × (dynamics + reward)) and the
+    terminal pi + Q1 + Q2 of all ``num_samples + num_pi_trajs`` sequences.
     """
     f, pc = forward_flops(cfg.model), cfg.planner
     h = pc.horizon if horizon is None else horizon
-    pi_rollout = pc.num_pi_trajs * h * (f["pi"] + f["dynamics"])
-    per_sequence = h * (f["dynamics"] + f["reward"]) + f["pi"] + f["q1"] + f["q2"]
-    return f["encoder"] + pi_rollout + pc.iterations * (pc.num_samples + pc.num_pi_trajs) * per_sequence
+    pi_rollout = pc.num_pi_trajs * h * (f["pi"] + f["dynamics"] + f["reward"])
+    per_iteration = (pc.num_samples * h * (f["dynamics"] + f["reward"])
+                     + (pc.num_samples + pc.num_pi_trajs) * (f["pi"] + f["q1"] + f["q2"]))
+    return f["encoder"] + pi_rollout + pc.iterations * per_iteration
