@@ -58,6 +58,7 @@ from tqdm.auto import tqdm  # noqa: E402
 
 from benchmarks.plan_breakdown import fixed_costs, plan_parts  # noqa: E402
 from benchmarks.timing import cpu_machine_info as machine_info, matmul_floor, percentiles  # noqa: E402
+from benchmarks.torch_reference import recomputed_flops  # noqa: E402
 from compact_jax.deploy.runtimes import (  # noqa: E402
     UnsupportedOpError,
     compile_iree,
@@ -257,8 +258,11 @@ def make_callers(variants, controller, runtimes, observations, threads, seed, ba
             start = time.perf_counter()
             caller = TorchCaller(controller, observations, threads, seed)
             caller.call()
-            out.append(({**base, "runtime": "torch", "build_s": time.perf_counter() - start,
-                         "note": "TD-MPC's PyTorch TOLD and planner, untrained weights"}, caller))
+            extra = recomputed_flops(v.cfg) if controller_kind(controller).plans else 0
+            out.append(({**base, "runtime": "torch", "build_s": time.perf_counter() - start, "flops": base["flops"]
+                         + extra, "note": "TD-MPC's PyTorch TOLD and planner, untrained weights; its planner rolls "
+                                          "the policy sequences out in every iteration (flops: ours + those)"},
+                        caller))
             bar.update(1)
     return out
 

@@ -21,6 +21,7 @@ import numpy as np
 
 from benchmarks.timing import percentiles, time_calls
 from compact_jax.io import atomic_write_json
+from compact_jax.tdmpc.model import forward_flops
 from experiments import cli
 
 
@@ -63,6 +64,14 @@ def build_told(torch):
             return self.q1(x), self.q2(x)
 
     return TOLD().eval()
+
+
+def recomputed_flops(cfg) -> int:
+    """The matrix-product FLOPs TD-MPC's planner makes beyond ``compact_jax.tdmpc.planner.plan``'s: it rolls the
+    ``num_pi_trajs`` policy sequences through the latent dynamics (and reward) again in every iteration, where
+    ``plan`` rolls them out once per plan (``model.forward_flops``)."""
+    f, pc = forward_flops(cfg.model), cfg.planner
+    return pc.iterations * pc.num_pi_trajs * pc.horizon * (f["dynamics"] + f["reward"])
 
 
 def build_planner(torch, model, horizon=5, iterations=6, num_samples=512, num_pi_trajs=25, num_elites=64,
