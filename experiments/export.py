@@ -29,6 +29,10 @@ gives the same per-episode verdict (certified, settled) on every episode and a m
 and how far apart they were before, and for each episode whose verdict differs (``differing_episodes``) which part
 of the certificate failed on each side, V's largest rise and the step it settles at. For the planner this replaces
 the per-step bound as the pass/fail test (the per-step numbers are still reported); the policy keeps both.
+``--rounding-control`` adds JAX's own controller with every weight moved one float32 step (``nudged_params``) to the
+same episodes: a change of rounding size and nothing else, so the verdicts *it* flips against JAX are what rounding
+alone does to these episodes — the floor against which a runtime's flips are read (``results.json
+["closed_loop"]["rounding_control"]``; reported, not a pass/fail test).
 """
 
 from __future__ import annotations
@@ -238,6 +242,9 @@ def build_parser():
     cli.add_positive(p, "--threads", os.cpu_count() or 1,
                      "closed loop: CPU threads of ONNX Runtime and IREE (default: this machine's cores; the "
                      "per-step parity check and the latency benchmark use 1)")
+    p.add_argument("--rounding-control", action="store_true",
+                   help="closed loop: also run JAX with every weight one float32 step up (a rounding-size change "
+                        "of the same controller) on the same episodes, and report the verdicts it flips against JAX")
     p.add_argument("--resume", action="store_true",
                    help=f"closed loop: read back the episodes an earlier run of the same command finished "
                         f"(OUT/{CLOSED_LOOP_CACHE}/, keyed by the programs, starts, keys and settings) and run the rest")
@@ -250,7 +257,16 @@ CLOSED_LOOP_STREAM = 11  # fold_in(key(seed), 11): the closed-loop parity's star
 CLOSED_LOOP_CACHE = "closed_loop_episodes"  # OUT/<this>/<digest>.npz: one finished episode of one runtime
 
 
-def closed_loop_parity(step, artifacts: dict, env, args, out: Path, program: tuple) -> dict:
+def nudged_params(params):
+    """Every float32 weight moved one representable step towards +inf: the same controller up to a change of
+    rounding size (a relative 6e-8 to 1.2e-7 per weight), for the rounding control."""
+    return jax.tree.map(lambda w: np.nextafter(np.asarray(w, np.float32), np.float32(np.inf)), params)
+
+
+CONTROL = "jax_one_ulp"  # the rounding control's runtime name
+
+
+def closed_loop_parity(step, artifacts: dict, env, args, out: Path, program: tuple, control_step=None) -> dict:
     """Every format's step as the controller of ``env`` on ``--closed-loop-episodes`` verdict episodes, and JAX's
     (``jit`` of the step) on the same: per format, the episodes whose verdict (certified, settled) differs from
     JAX's, the mean returns and their relative difference, and where the actions first part (> 1e-3).
@@ -271,7 +287,8 @@ def closed_loop_parity(step, artifacts: dict, env, args, out: Path, program: tup
     runner = EpisodeRunner(env, v_features(ref, v_variables, ref_cfg, lyap_cfg))
     runs = {"jax": lambda: load_runtime("jax", step.fn),
             **{fmt: (lambda fmt=fmt: load_runtime(FORMAT_RUNTIMES[fmt], artifacts[fmt], args.threads))
-               for fmt in FORMAT_RUNTIMES if fmt in artifacts}}
+               for fmt in FORMAT_RUNTIMES if fmt in artifacts},
+            **({} if control_step is None else {CONTROL: lambda: load_runtime("jax", control_step.fn)})}
     cache = TraceCache(out / CLOSED_LOOP_CACHE)
     if not args.resume:
         cache.clear()  # a fresh run reads nothing of an older one
@@ -287,7 +304,7 @@ def closed_loop_parity(step, artifacts: dict, env, args, out: Path, program: tup
                     run = make() if run is None else run  # loaded once, and only if an episode is not stored
                     return runner.episode(step, run, starts[i], verdict.kick_step(task), float(kicks[i]),
                                           act_keys[i], length)
-                threads = 0 if name in ("jax", "stablehlo") else args.threads
+                threads = 0 if name in ("jax", "stablehlo", CONTROL) else args.threads
                 eps.append(cached(cache, ("closed-loop episode", name, *program, threads, starts[i], kicks[i],
                                           act_keys[i], *shared), compute))
                 bar.update(1)
@@ -309,7 +326,8 @@ def closed_loop_parity(step, artifacts: dict, env, args, out: Path, program: tup
         rel = abs(float(j["return"].mean()) - out["jax"]["return_mean"]) / max(abs(out["jax"]["return_mean"]), 1e-9)
         parted = [first_divergence(actions[name][i], actions["jax"][i], 1e-3) for i in range(len(keys))]
         differing = verdict_differences(ref_j, j, criteria.rise_tol, verdict.settle_by(task))
-        out["formats"][name] = {
+        side = out.setdefault("rounding_control", {}) if name == CONTROL else out["formats"].setdefault(name, {})
+        side.update({
             "certified": int(j["certified"].sum()), "settled": int(j["settled"].sum()),
             "verdict_differs": len(differing),
             "differing_episodes": differing,
@@ -320,8 +338,11 @@ def closed_loop_parity(step, artifacts: dict, env, args, out: Path, program: tup
             "max_action_difference_before_parting": max(
                 (float(np.max(np.abs(actions[name][i][:d] - actions["jax"][i][:d]))) for i, d in
                  enumerate(length if d is None else d for d in parted) if d > 0), default=0.0),
-        }
-        out["formats"][name]["ok"] = out["formats"][name]["verdict_differs"] == 0 and rel <= args.return_tolerance
+        })
+        side["ok"] = side["verdict_differs"] == 0 and rel <= args.return_tolerance
+    if control_step is not None:
+        out["rounding_control"]["what"] = ("JAX's controller with every weight one float32 step up "
+                                           "(experiments.export.nudged_params)")
     return out
 
 
@@ -345,6 +366,8 @@ def verdict_differences(reference: dict, other: dict, rise_tol: float, settle_by
 def run(args) -> dict:
     if args.cross_compile and "iree" not in args.formats:
         raise ValueError("--cross-compile needs the iree format")
+    if args.rounding_control and not args.closed_loop_episodes:
+        raise ValueError("--rounding-control needs --closed-loop-episodes")
     missing = missing_runtimes([FORMAT_RUNTIMES[f] for f in args.formats])
     if missing:
         raise ValueError(f"missing packages {missing}: pip install 'compact_jax[deploy]'")
@@ -375,7 +398,9 @@ def run(args) -> dict:
     values = value_parity(cfg, params, observations, args.seed, args.formats) if plans else None
     program = (params, dataclasses.asdict(cfg), args.controller, package_versions(),  # what the artifacts are made of
                IreeTarget.host().flags())
-    loop = closed_loop_parity(step, artifacts, env, args, out, program) if args.closed_loop_episodes else None
+    control = controller_step(cfg, nudged_params(params), args.controller) if args.rounding_control else None
+    loop = (closed_loop_parity(step, artifacts, env, args, out, program, control) if args.closed_loop_episodes
+            else None)
     result = {
         "controller": args.controller,
         **({"planner": args.planner, "planner_settings": dataclasses.asdict(cfg.planner)}
@@ -413,10 +438,11 @@ def run(args) -> dict:
         j = loop["jax"]
         print(f"closed loop, {loop['episodes']} fresh verdict episodes: JAX certified {j['certified']}, settled "
               f"{j['settled']}, return {j['return_mean']:.1f}")
-        for fmt, r in loop["formats"].items():
+        for fmt, r in {**loop["formats"], **({CONTROL: loop["rounding_control"]} if "rounding_control" in loop
+                                             else {})}.items():
             print(f"  {fmt:<14} certified {r['certified']}, verdict differs on {r['verdict_differs']}, return "
                   f"{r['return_mean']:.1f} ({100 * r['return_relative_difference']:.2f} % off), actions never part "
-                  f"on {r['never_part']}/{loop['episodes']} -> {'ok' if r['ok'] else 'FAIL'}")
+                  f"on {r['never_part']}/{loop['episodes']} -> {_loop_mark(fmt, r['ok'])}")
             for d in r["differing_episodes"]:  # which part of the certificate each side failed, and by how much
                 print(f"    episode {d['episode']}: " + "; ".join(
                     f"{who} {'certified' if e['certified'] else 'rejected (' + ', '.join(e['failed']) + ')'}, "
@@ -432,6 +458,12 @@ def run(args) -> dict:
         print(f"error: {failed} differ from JAX by more than --tolerance {args.tolerance:g}", file=sys.stderr)
         raise SystemExit(1)
     return result
+
+
+def _loop_mark(name: str, ok: bool) -> str:
+    if name == CONTROL:  # the control is the floor a runtime's flips are read against, not a test
+        return "same as JAX" if ok else "differs from JAX (rounding alone)"
+    return "ok" if ok else "FAIL"
 
 
 def main(argv=None) -> dict:

@@ -34,7 +34,8 @@ COMMANDS = _commands()
 WITH_CHECKPOINT = ["experiments.component_sensitivity", "experiments.evaluate", "experiments.lyapunov_report",
                    "experiments.pruning_groups", "experiments.sparsity_target", "experiments.stability_boundary",
                    "experiments.table3", "experiments.train_lyapunov", "benchmarks.latency",
-                   "benchmarks.search_throughput", "benchmarks.compensation_speed", "benchmarks.plan_breakdown"]
+                   "benchmarks.search_throughput", "benchmarks.compensation_speed", "benchmarks.plan_breakdown",
+                   "benchmarks.gpu_profile"]
 AGENT_ARGS = {"experiments.evaluate": ["--controller", "policy"]}  # the default controller needs no agent
 
 
@@ -119,6 +120,7 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("experiments.return_bound", ["--compare", "MISSING"], "no such file"),
     ("experiments.return_bound", ["--compare", "BADTYPES"], r"\['seed', 'returns', 'integrator'\] have the wrong type"),
     ("experiments.export", ["--controller", "policy", "--planner", "light"], "--planner needs --controller plan"),
+    ("experiments.export", ["--rounding-control"], "--rounding-control needs --closed-loop-episodes"),
     ("experiments.evaluate", ["--controller", "policy", "--checkpoint", "BADENV"], "its env block must be a dict"),
     ("benchmarks.env_throughput", ["--batch", "0"], "--batch: must be >= 1"),
     ("benchmarks.env_throughput", ["--steps", "-3"], "--steps: must be >= 1"),
@@ -136,6 +138,9 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("experiments.export", ["--cross-compile", "rpi5", "--formats", "onnx"], "--cross-compile needs"),
     ("benchmarks.torch_reference", ["--plan-calls", "0"], "--plan-calls: must be >= 1"),
     ("benchmarks.plan_breakdown", ["--widths", "0"], "--widths must be >= 1"),
+    ("benchmarks.hidden_layer", ["--rows", "0"], "--rows: must be >= 1"),
+    ("benchmarks.hidden_layer", ["--matmul", "float32"], "--matmul: invalid choice"),
+    ("benchmarks.gpu_profile", ["--controller", "policy"], "--matmul applies to --controller plan"),
     ("benchmarks.plan_breakdown", ["--reps", "0"], "--reps: must be >= 1"),
     ("benchmarks.update_speed", ["--updates", "0"], "--updates: must be >= 1"),
     ("experiments.evaluate", ["--backend", "dm_control", "--gif"], "--gif is not supported"),

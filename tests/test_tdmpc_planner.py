@@ -130,10 +130,10 @@ def test_bfloat16_matmuls_round_the_mlps_operands_but_not_the_encoders():
         for method, args, component in ((TOLD.next, (z, a), "dynamics"), (TOLD.Q, (z, a), "q1"),
                                          (TOLD.pi, (z,), "pi")):
             jaxpr = jax.make_jaxpr(lambda *xs: reduced.apply(params, *xs, method=method))(*args)
-            products = {(e.outvars[0].aval.shape[-1], e.outvars[0].aval.dtype) for e in jaxpr.eqns
-                        if e.primitive.name == "dot_general"}
+            layers = {(e.outvars[0].aval.shape[-1], e.outvars[0].aval.dtype) for e in jaxpr.eqns
+                      if e.primitive.name == "custom_vmap_call"}  # the hidden layers (tdmpc.hidden_layer)
             hidden = CFG.model.width(f"{component}/Dense_0")
-            assert (hidden, np.dtype(dtype)) in products and (hidden, np.float32) not in products, products
+            assert layers == {(hidden, np.dtype(dtype))}, layers
             assert all(o.dtype == jnp.float32 for o in jaxpr.out_avals), (component, jaxpr.out_avals)
     z16 = TOLD(CFG.model, matmul="float16").apply(params, z, a, method=TOLD.next)[0]
     np.testing.assert_allclose(np.asarray(z16), np.asarray(z_exact), atol=0.01)  # float16: 3 more mantissa bits

@@ -149,9 +149,10 @@ class PlannerConfig:
     ``num_pi_trajs`` = int(mixture_coef · num_samples) = int(0.05 · 512) = 25 trajectories come from the policy.
     ``matmul``: the precision of the matrix products of the MLPs the planner rolls out (dynamics, reward, pi, Q;
     not the encoder): ``"float32"`` (TD-MPC's), ``"bfloat16"`` or ``"float16"`` (operands rounded to 16 bits,
-    products accumulated in float32, the hidden activations stored in 16 bits and the MLPs' outputs in float32:
-    ``model._layers`` — tensor-core speed and half the activation bytes on a GPU; an option for the search, kept
-    only where it changes no stability verdict, see ``benchmarks.search_throughput``).
+    products accumulated in float32, the hidden layers' bias and ELU in float32 and their outputs stored in 16 bits,
+    the MLPs' outputs in float32: ``model._layers``, ``hidden_layer`` — tensor-core speed, half the activation bytes
+    and, on a Hopper GPU, one kernel per hidden layer; an option for the search, kept only where it changes no
+    stability verdict, see ``benchmarks.search_throughput``).
     """
 
     horizon: int = 5

@@ -15,9 +15,10 @@ exactly 1,548,360 parameters (COM-PACT, Table 1). Every layer takes its width fr
 width unless ``ModelConfig.widths`` overrides it), so a compacted model (``compacted.compacted_agent``) is a TOLD too.
 
 ``TOLD(cfg, matmul="bfloat16")`` (or ``"float16"``) runs the MLPs in 16 bits (the planner's option,
-``PlannerConfig.matmul``): matrix products from 16-bit operands accumulated in float32, the hidden layers' outputs
-(bias, ELU) stored in 16 bits, the outputs the planner adds up or feeds back (latent, reward, π's mean, Q) and the
-LayerNorm's statistics in float32. Its params are the float32 model's.
+``PlannerConfig.matmul``): matrix products from 16-bit operands accumulated in float32, the hidden layers' bias and
+ELU on the float32 sums and their outputs stored in 16 bits (``hidden_layer``), the outputs the planner adds up or
+feeds back (latent, reward, π's mean, Q) and the LayerNorm's statistics in float32. Its params are the float32
+model's.
 
 Initialisation is TD-MPC's ``orthogonal_init``: orthogonal weights (gain √2 for the ReLU convolutions, 1 for linear
 layers), zero biases, and zero last layers for the reward and both Q-functions.
@@ -26,6 +27,7 @@ layers), zero biases, and zero last layers for the reward and both Q-functions.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from functools import partial
 
 import flax.linen as nn
@@ -35,6 +37,7 @@ from jax import lax
 
 from compact_jax.layers import KeptUnitsLayerNorm
 from compact_jax.tdmpc.config import MATMULS, ModelConfig
+from compact_jax.tdmpc.hidden_layer import hidden_layer
 
 _LINEAR_INIT = nn.initializers.orthogonal(1.0)
 _CONV_INIT = nn.initializers.orthogonal(math.sqrt(2.0))  # nn.init.calculate_gain("relu")
@@ -57,16 +60,32 @@ def rounded_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_e
                            preferred_element_type=jnp.float32)
 
 
-_REDUCED = {"bfloat16": jnp.bfloat16, "float16": jnp.float16}
+REDUCED_DTYPES = {"bfloat16": jnp.bfloat16, "float16": jnp.float16}  # the 16-bit matmul modes
 
 
-def _layers(matmul: str) -> tuple[dict, dict]:
-    """``nn.Dense`` arguments of an MLP's hidden layers and of its output layer at precision ``matmul``.
+class HiddenDense(nn.Module):
+    """A 16-bit hidden layer with ``nn.Dense``'s parameters (``kernel`` (in, features), ``bias``):
+    ``activation(x @ kernel + bias)`` from 16-bit operands, the bias and activation on the float32 sum, one
+    rounding to ``dtype`` (``hidden_layer``: one Mosaic GPU kernel on a Hopper GPU, XLA elsewhere)."""
 
-    In bfloat16 or float16 the hidden layers compute in that type (``dtype``: operands, bias and output; XLA
-    accumulates the products in float32): on a GPU the planner's rollouts are bound by moving the (samples × 512)
-    hidden activations through memory, and each one is written and read twice (the product, then bias + ELU), so
-    storing them in 16 bits halves those bytes. The output layer keeps float32 outputs (``rounded_dot_general``):
+    features: int
+    dtype: type
+    activation: str | None = "elu"
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", _LINEAR_INIT, (x.shape[-1], self.features), jnp.float32)
+        bias = self.param("bias", _ZERO, (self.features,), jnp.float32)
+        return hidden_layer(x, kernel, bias, dtype=self.dtype, activation=self.activation)
+
+
+def _layers(matmul: str) -> tuple[Callable[..., jax.Array], dict]:
+    """An MLP's hidden layers at precision ``matmul`` — ``hidden(x, features, name, activation)`` — and the
+    ``nn.Dense`` arguments of its output layer.
+
+    In bfloat16 or float16 a hidden layer is a ``HiddenDense``: on a GPU the planner's rollouts are bound by moving
+    the (samples × 512) hidden activations through memory, so they are stored in 16 bits, and written once (product,
+    bias and ELU in one kernel on a Hopper GPU). The output layer keeps float32 outputs (``rounded_dot_general``):
     the latent is fed back for the horizon and the rewards and Q are summed into the value that ranks the
     sequences. float16 keeps TF32's 10-bit mantissa — what a GPU's float32 products round their operands to —
     where bfloat16 keeps 7; its range (65,504) is ~500 × the largest hidden activation of the shipped agent's
@@ -75,9 +94,17 @@ def _layers(matmul: str) -> tuple[dict, dict]:
     if matmul not in MATMULS:
         raise ValueError(f"matmul must be one of {MATMULS}, got {matmul!r}")
     if matmul == "float32":
-        return {}, {}
-    dtype = _REDUCED[matmul]
-    return {"dtype": dtype}, {"dot_general": partial(rounded_dot_general, operand_dtype=dtype)}
+        def hidden(x, features, name, activation="elu"):
+            y = nn.Dense(features, kernel_init=_LINEAR_INIT, bias_init=_ZERO, name=name)(x)
+            return nn.elu(y) if activation == "elu" else y
+
+        return hidden, {}
+    dtype = REDUCED_DTYPES[matmul]
+
+    def hidden(x, features, name, activation="elu"):
+        return HiddenDense(features, dtype, activation, name=name)(x)
+
+    return hidden, {"dot_general": partial(rounded_dot_general, operand_dtype=dtype)}
 
 
 class Encoder(nn.Module):
@@ -122,11 +149,10 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         hidden, last = _layers(self.matmul)
-        dense = partial(nn.Dense, bias_init=_ZERO, kernel_init=_LINEAR_INIT, **hidden)
-        x = nn.elu(dense(self.hidden[0])(x))
-        x = nn.elu(dense(self.hidden[1])(x))
+        x = hidden(x, self.hidden[0], "Dense_0")
+        x = hidden(x, self.hidden[1], "Dense_1")
         return nn.Dense(self.out_dim, bias_init=_ZERO, kernel_init=_ZERO if self.zero_last else _LINEAR_INIT,
-                        **last)(x)
+                        name="Dense_2", **last)(x)
 
 
 class QFunction(nn.Module):
@@ -144,11 +170,10 @@ class QFunction(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         hidden, last = _layers(self.matmul)
-        dense = partial(nn.Dense, bias_init=_ZERO, kernel_init=_LINEAR_INIT, **hidden)
-        x = dense(self.hidden[0])(x).astype(jnp.float32)  # the norm's statistics in float32 at any precision
+        x = hidden(x, self.hidden[0], "Dense_0", None).astype(jnp.float32)  # the norm's statistics in float32
         x = jnp.tanh(KeptUnitsLayerNorm(epsilon=self.eps, name="LayerNorm_0")(x))
-        x = nn.elu(dense(self.hidden[1])(x))
-        return nn.Dense(1, bias_init=_ZERO, kernel_init=_ZERO, **last)(x)[..., 0]
+        x = hidden(x, self.hidden[1], "Dense_1")
+        return nn.Dense(1, bias_init=_ZERO, kernel_init=_ZERO, name="Dense_2", **last)(x)[..., 0]
 
 
 def truncated_normal_action(mu: jax.Array, std: jax.Array, key: jax.Array, clip: float = 0.3) -> jax.Array:

@@ -13,7 +13,7 @@ the elites are kept in sample order (``elite_indices``), so a rounding differenc
 which one a key draws.
 The planning mean is warm-started from the previous step's, shifted by one (``PlannerState``).
 ``cfg.planner.matmul = "bfloat16"`` runs the rolled-out MLPs in bfloat16 (products from bfloat16 operands, hidden
-activations stored in bfloat16, outputs in float32; ``model._layers``).
+activations stored in bfloat16, outputs in float32; ``model._layers``, ``hidden_layer``).
 
 ``plan`` has no batch dimension of its own; ``jax.vmap`` it over environments (obs, state, key) and/or over a
 leading axis of ``params`` (a population of controllers). The configuration is a static argument, so a vmapped
@@ -73,7 +73,11 @@ def terminal_values(params, zh: jax.Array, key: jax.Array, cfg: TDMPCConfig) -> 
     action with ``min_std`` noise from ``key`` (TD-MPC)."""
     pc = cfg.planner
     model = TOLD(cfg.model, matmul=pc.matmul)
-    q1, q2 = model.apply(params, zh, model.apply(params, zh, pc.min_std, key, method=TOLD.pi), method=TOLD.Q)
+    # π's action is materialised before Q reads it: XLA:GPU otherwise fuses π's last layer (512 → 1, a reduction)
+    # into the concatenation of Q's input, where each thread sums its 512 products alone — 3.8 s of a 21.1 s search
+    # generation on the H100 (P = 256, K = 4, bfloat16); with the barrier 17.8 s. Values unchanged.
+    a = jax.lax.optimization_barrier(model.apply(params, zh, pc.min_std, key, method=TOLD.pi))
+    q1, q2 = model.apply(params, zh, a, method=TOLD.Q)
     return jnp.minimum(q1, q2)
 
 
