@@ -39,8 +39,8 @@ def build_parser():
     p.add_argument("--controller", choices=CONTROLLERS, default="plan", help="the controller searched (default plan)")
     cli.add_positive(p, "--population", 256, "controllers P in the generation (default 256)")
     cli.add_positive(p, "--episodes", 4, "episodes K per controller (default 4)")
-    p.add_argument("--matmul", choices=MATMULS, default="bfloat16",
-                   help="with --controller plan: the planner MLPs' precision (default bfloat16)")
+    p.add_argument("--matmul", choices=MATMULS, default=None,
+                   help="with --controller plan: the planner MLPs' precision (default bfloat16, the GPU search's)")
     cli.add_positive(p, "--top", 25, "kernels listed per stream (default 25)")
     cli.add_checkpoint(p)
     cli.add_integrator(p, agent=True)
@@ -73,13 +73,15 @@ def kernel_times(xplane: str, top: int) -> dict:
 
 
 def run(args):
-    if args.matmul != "float32" and not controller_kind(args.controller).plans:
+    plans = controller_kind(args.controller).plans
+    if args.matmul is not None and not plans:
         raise ValueError("--matmul applies to --controller plan")
+    matmul = (args.matmul or "bfloat16") if plans else "float32"
     cli.agent_env(args)  # checks the checkpoint before anything is built
     out = cli.out_dir(args)
     problem = load_problem(args.checkpoint, controller=args.controller)
-    if controller_kind(args.controller).plans:
-        problem = with_planner(problem, planner_config("full", agent_planner(args.checkpoint), args.matmul))
+    if plans:
+        problem = with_planner(problem, planner_config("full", agent_planner(args.checkpoint), matmul))
     evaluate = make_evaluator(problem.params, problem.v_variables, episode_keys(args.seed, 0, args.episodes),
                               problem.setup)
     x = np.random.default_rng(args.seed).normal(0.02, 0.02, (args.population, problem.space.dim)).clip(0, 1)
@@ -91,12 +93,15 @@ def run(args):
     with tempfile.TemporaryDirectory() as trace_dir:
         with jax.profiler.trace(trace_dir):
             jax.block_until_ready(evaluate(c))
-        streams = kernel_times(glob.glob(os.path.join(trace_dir, "**", "*.xplane.pb"), recursive=True)[0], args.top)
-    result = {"benchmark": "gpu_profile", **machine_info(), "controller": args.controller, "matmul": args.matmul,
-              "population": args.population, "episodes": args.episodes, "generation_s": generation_s,
-              "streams": streams}
+        traces = glob.glob(os.path.join(trace_dir, "**", "*.xplane.pb"), recursive=True)
+        if not traces:
+            raise cli.fail("jax.profiler wrote no trace (is another profiler session running?)")
+        streams = kernel_times(traces[0], args.top)
+    result = {"benchmark": "gpu_profile", **machine_info(), "controller": args.controller, "matmul": matmul,
+              "population": args.population, "episodes": args.episodes, "seed": args.seed,
+              "checkpoint": args.checkpoint, "generation_s": generation_s, "streams": streams}
     path = atomic_write_json(out / f"gpu_profile_{jax.devices()[0].platform}.json", result)
-    print(f"one generation: {generation_s:.2f} s (P = {args.population}, K = {args.episodes}, {args.matmul})")
+    print(f"one generation: {generation_s:.2f} s (P = {args.population}, K = {args.episodes}, {matmul})")
     for name, s in sorted(streams.items(), key=lambda kv: -kv[1]["total_ms"])[:3]:
         print(f"== {name}: {s['total_ms']:.1f} ms in {s['events']} events")
         for kernel, calls, ms in s["top"]:

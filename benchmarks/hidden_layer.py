@@ -33,7 +33,7 @@ def build_parser():
     cli.add_positive(p, "--units", 512, "output units N (default 512)")
     p.add_argument("--matmul", choices=tuple(REDUCED_DTYPES), nargs="+", default=["bfloat16"],
                    help="16-bit types to time (default bfloat16)")
-    cli.add_positive(p, "--reps", 30, "timed calls per row (after 3 warm-up calls)")
+    cli.add_positive(p, "--reps", 30, "timed calls per row, after 3 warm-up calls (default 30)")
     cli.add_seed(p)
     cli.add_out(p, "hidden_layer_<platform>.json (benchmarks/results holds the committed ones)")
     return p
@@ -56,14 +56,19 @@ def measure(args, k: int, matmul: str, use_kernel: bool, key) -> tuple[dict, np.
 
 
 def run(args):
+    misfits = [k for k in args.inputs if not hl.fits(args.rows, k, args.units)]
+    if misfits:  # XLA would run them on either side: a "kernel" row that is not one
+        raise ValueError(f"--rows {args.rows} x --units {args.units} at --inputs {misfits} fill none of the kernel's "
+                         f"tiles (rows a multiple of {hl.TILE_M}, units of 128 for K <= 64 and of 64 above)")
     out = cli.out_dir(args)
+    hopper = hl.on_hopper()
     key = jax.random.key(args.seed)
     rows = []
     for matmul in args.matmul:
         for k in args.inputs:
             xla, reference = measure(args, k, matmul, False, key)
             rows.append(xla)
-            if hl._on_hopper():
+            if hopper:
                 kernel, got = measure(args, k, matmul, True, key)
                 step = float(jnp.finfo(REDUCED_DTYPES[matmul]).eps)
                 kernel.update(speedup_over_xla=xla["ms_median"] / kernel["ms_median"],
@@ -72,14 +77,14 @@ def run(args):
                               fraction_different=float(np.mean(got != reference)))
                 rows.append(kernel)
     result = {"benchmark": "hidden_layer", **machine_info(), "population": args.population, "rows": args.rows,
-              "units": args.units, "kernel_available": hl._on_hopper(), "results": rows}
+              "units": args.units, "reps": args.reps, "seed": args.seed, "kernel_available": hopper, "results": rows}
     path = atomic_write_json(out / f"hidden_layer_{jax.devices()[0].platform}.json", result)
     print(f"P = {args.population}, {args.rows} rows, {args.units} units   [{jax.devices()[0].device_kind}]")
     print(f"{'matmul':>8} {'K':>4} {'impl':>18} {'ms (median)':>11} {'TFLOP/s':>8} {'vs XLA':>7}")
     for r in rows:
         print(f"{r['matmul']:>8} {r['inputs']:>4} {r['impl']:>18} {r['ms_median']:>11.3f} {r['tflops_median']:>8.1f} "
               f"{r.get('speedup_over_xla', 1.0):>6.2f}x")
-    if not hl._on_hopper():
+    if not hopper:
         print("no Hopper GPU here: XLA only (the kernel needs sm_90)")
     print(f"wrote {path}")
     return result

@@ -258,9 +258,16 @@ CLOSED_LOOP_CACHE = "closed_loop_episodes"  # OUT/<this>/<digest>.npz: one finis
 
 
 def nudged_params(params):
-    """Every float32 weight moved one representable step towards +inf: the same controller up to a change of
-    rounding size (a relative 6e-8 to 1.2e-7 per weight), for the rounding control."""
-    return jax.tree.map(lambda w: np.nextafter(np.asarray(w, np.float32), np.float32(np.inf)), params)
+    """Every non-zero floating weight moved one representable step towards +inf: the same controller up to a change
+    of rounding size (a relative 6e-8 to 1.2e-7 per float32 weight), for the rounding control. Exact zeros stay
+    zero: a pruned unit's zero LayerNorm scale is what marks it removed (``KeptUnitsLayerNorm``)."""
+    def nudge(w):
+        w = np.asarray(w)
+        if not np.issubdtype(w.dtype, np.floating):
+            return w
+        return np.where(w == 0, w, np.nextafter(w, np.array(np.inf, w.dtype)))
+
+    return jax.tree.map(nudge, params)
 
 
 CONTROL = "jax_one_ulp"  # the rounding control's runtime name
@@ -326,8 +333,7 @@ def closed_loop_parity(step, artifacts: dict, env, args, out: Path, program: tup
         rel = abs(float(j["return"].mean()) - out["jax"]["return_mean"]) / max(abs(out["jax"]["return_mean"]), 1e-9)
         parted = [first_divergence(actions[name][i], actions["jax"][i], 1e-3) for i in range(len(keys))]
         differing = verdict_differences(ref_j, j, criteria.rise_tol, verdict.settle_by(task))
-        side = out.setdefault("rounding_control", {}) if name == CONTROL else out["formats"].setdefault(name, {})
-        side.update({
+        side = {
             "certified": int(j["certified"].sum()), "settled": int(j["settled"].sum()),
             "verdict_differs": len(differing),
             "differing_episodes": differing,
@@ -338,11 +344,14 @@ def closed_loop_parity(step, artifacts: dict, env, args, out: Path, program: tup
             "max_action_difference_before_parting": max(
                 (float(np.max(np.abs(actions[name][i][:d] - actions["jax"][i][:d]))) for i, d in
                  enumerate(length if d is None else d for d in parted) if d > 0), default=0.0),
-        })
-        side["ok"] = side["verdict_differs"] == 0 and rel <= args.return_tolerance
-    if control_step is not None:
-        out["rounding_control"]["what"] = ("JAX's controller with every weight one float32 step up "
-                                           "(experiments.export.nudged_params)")
+        }
+        same = side["verdict_differs"] == 0 and rel <= args.return_tolerance
+        if name == CONTROL:  # the floor a runtime's flips are read against, not a pass/fail test
+            out["rounding_control"] = {"what": "JAX's controller with every non-zero weight one float32 step up "
+                                               "(experiments.export.nudged_params)",
+                                       **side, "same_verdicts_and_return": same}
+        else:
+            out["formats"][name] = {**side, "ok": same}
     return out
 
 
@@ -442,7 +451,7 @@ def run(args) -> dict:
                                              else {})}.items():
             print(f"  {fmt:<14} certified {r['certified']}, verdict differs on {r['verdict_differs']}, return "
                   f"{r['return_mean']:.1f} ({100 * r['return_relative_difference']:.2f} % off), actions never part "
-                  f"on {r['never_part']}/{loop['episodes']} -> {_loop_mark(fmt, r['ok'])}")
+                  f"on {r['never_part']}/{loop['episodes']} -> {_loop_mark(fmt, r)}")
             for d in r["differing_episodes"]:  # which part of the certificate each side failed, and by how much
                 print(f"    episode {d['episode']}: " + "; ".join(
                     f"{who} {'certified' if e['certified'] else 'rejected (' + ', '.join(e['failed']) + ')'}, "
@@ -460,10 +469,10 @@ def run(args) -> dict:
     return result
 
 
-def _loop_mark(name: str, ok: bool) -> str:
+def _loop_mark(name: str, row: dict) -> str:
     if name == CONTROL:  # the control is the floor a runtime's flips are read against, not a test
-        return "same as JAX" if ok else "differs from JAX (rounding alone)"
-    return "ok" if ok else "FAIL"
+        return "same as JAX" if row["same_verdicts_and_return"] else "differs from JAX (rounding alone)"
+    return "ok" if row["ok"] else "FAIL"
 
 
 def main(argv=None) -> dict:

@@ -154,16 +154,19 @@ def test_an_exported_controller_runs_the_closed_loop_beside_jax(tmp_path, capsys
 def test_the_rounding_control_is_jax_with_every_weight_one_step_up(tmp_path, capsys):
     """``--rounding-control``: JAX's own controller with its weights one float32 step up runs the same episodes
     and is reported beside the runtimes (not judged): a rounding-size change, so its actions part from JAX's."""
-    params = {"w": np.array([1.0, -2.0, 0.0], np.float32), "b": {"c": np.array([3e-8], np.float32)}}
+    params = {"w": np.array([1.0, -2.0, 5.0], np.float32), "b": {"c": np.array([3e-8], np.float32)},
+              "scale": np.array([0.0, 0.5], np.float32), "steps": np.array([3], np.int32)}
     nudged = export_cli.nudged_params(params)
-    assert all(np.all(n > p) and np.all(np.abs(n - p) <= np.abs(np.spacing(p)) + 1e-45)
-               for n, p in zip(jax.tree.leaves(nudged), jax.tree.leaves(params)))
+    for n, p in ((nudged["w"], params["w"]), (nudged["b"]["c"], params["b"]["c"])):
+        assert np.all(n > p) and np.all(n - p <= np.abs(np.spacing(p)))  # one step up
+    assert nudged["scale"][0] == 0.0 and nudged["scale"][1] > 0.5  # a pruned unit's zero scale stays zero
+    assert nudged["steps"].dtype == np.int32 and nudged["steps"][0] == 3
     out = tmp_path / "loop"
     export_cli.main(["--out", str(out), "--controller", "policy", "--steps", "2", "--formats", "stablehlo",
                      "--closed-loop-episodes", "1", "--verdict", "tiny", "--no-progress", "--rounding-control"])
     loop = json.loads((out / "results.json").read_text())["closed_loop"]
     control = loop["rounding_control"]
-    assert "one float32 step" in control["what"] and loop["formats"]["stablehlo"]["ok"]
+    assert "one float32 step" in control["what"] and loop["formats"]["stablehlo"]["ok"] and "ok" not in control
     assert control["never_part"] == 0 or control["max_action_difference_before_parting"] > 0  # not JAX's program
     assert control["return_mean"] > 0 and "jax_one_ulp" in capsys.readouterr().out
 

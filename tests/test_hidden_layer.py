@@ -19,7 +19,7 @@ def _layer(key, rows_shape, k=51, n=512, batch=()):
 
 
 @pytest.mark.parametrize("dtype", [jnp.bfloat16, jnp.float16])
-def test_the_hidden_layer_rounds_its_operands_and_its_output_once(dtype):
+def test_the_hidden_layer_rounds_its_operands_and_applies_elu_to_the_float32_sum(dtype):
     x, w, b = _layer(0, (8,), k=51, n=32)
     rounded = np.asarray(x.astype(dtype).astype(jnp.float32)) @ np.asarray(w.astype(dtype).astype(jnp.float32))
     y = rounded + np.asarray(b)
@@ -51,7 +51,7 @@ def test_vmapping_the_hidden_layer_over_rows_and_over_layers_equals_the_layer_pe
 
 
 def _kernels_in(fn, *args) -> int:
-    """How many Mosaic GPU kernels ``fn`` lowers to for CUDA (lowering needs no GPU)."""
+    """How often ``fn``'s StableHLO for CUDA names a Mosaic GPU call (0: none; lowering needs no GPU)."""
     return jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).as_text().count("mosaic_gpu")
 
 
@@ -70,7 +70,7 @@ def test_the_kernel_runs_the_searchs_rollout_layers_and_xla_the_rest():
                        x[0, 0], w[0, :, :200], b[0, :200]) == 0
 
 
-@pytest.mark.skipif(not hl._on_hopper(), reason="the Mosaic GPU kernel needs a Hopper GPU (sm_90)")
+@pytest.mark.skipif(not hl.on_hopper(), reason="the Mosaic GPU kernel needs a Hopper GPU (sm_90)")
 @pytest.mark.parametrize("k", [51, 512])
 @pytest.mark.parametrize("dtype", [jnp.bfloat16, jnp.float16])
 def test_the_kernel_computes_the_xla_arithmetic_on_a_hopper_gpu(k, dtype):

@@ -9,12 +9,17 @@ ELU (cuBLAS has no ELU epilogue, and XLA does not fuse one into its products). O
 ``hidden_layer`` is one Pallas Mosaic GPU kernel per layer instead: WGMMA products into a float32 accumulator in
 registers, bias + ELU on the accumulator, one 16-bit store. Everywhere else, and where the rows or units do not fill
 its tiles, XLA computes the same arithmetic (``reference``), so a run differs between backends by summation order
-only. Measured at the search's shapes (256 controllers × 2048 rows × 512 units, H100, against XLA's same
+and ``exp``'s rounding only. Measured at the search's shapes (256 controllers × 2048 rows × 512 units, H100, against XLA's same
 arithmetic; outputs bitwise XLA's there): the first layers (K = 51, padded to 64) 1.25 → 0.60 ms, the 512 × 512
 layers 1.80 → 1.26 ms (``benchmarks.hidden_layer``, ``benchmarks/results/hidden_layer_h100.json``).
 
 Batching: ``jax.vmap`` over rows only (the same layer for every row: one controller's episodes) merges them into
-the kernel's rows; over layers too (a population of controllers) it becomes the kernel's batch axis.
+the kernel's rows; over layers too (a population of controllers) it becomes the kernel's batch axis. The search
+vmaps controllers outside episodes (``lyapunov.closed_loop``), so both fold without copies; the other nesting
+broadcasts the weights along the outer axis (correct, but a copy per call).
+
+Where: the kernel is chosen when the *default* device is a Hopper GPU (``on_hopper``), at trace time; to compile a
+16-bit model for the CPU on such a host, pass ``use_kernel=False`` (the exports compile the float32 model).
 """
 
 from __future__ import annotations
@@ -31,7 +36,10 @@ ACTIVATIONS = ("elu", None)
 
 
 def _activate(y: jax.Array, activation: str | None) -> jax.Array:
-    if activation == "elu":  # max(y, 0) + (exp(min(y, 0)) - 1): ELU in ops the Mosaic GPU lowering has
+    # ELU as max(y, 0) + (exp(min(y, 0)) - 1), in ops the Mosaic GPU lowering has (no expm1): near y = 0 the
+    # subtraction keeps an absolute error of ~6e-8 (exp's rounding at 1), so a tiny negative ELU (|y| < 1e-4) is off
+    # by more than its own 16-bit step, but by less than any unit's activation of typical size (0.01–1) moves.
+    if activation == "elu":
         return jnp.maximum(y, 0.0) + (jnp.exp(jnp.minimum(y, 0.0)) - 1.0)
     return y
 
@@ -51,7 +59,7 @@ def _reference_batched(x, kernel, bias, dtype, activation):
 
 
 @functools.cache
-def _on_hopper() -> bool:
+def on_hopper() -> bool:
     """Whether the default device is an NVIDIA GPU of compute capability 9.x (WGMMA, TMA)."""
     device = jax.devices()[0]
     return device.platform == "gpu" and str(getattr(device, "compute_capability", "0")).startswith("9")
@@ -63,7 +71,8 @@ def _tile_n(k: int) -> int:
     return 128 if k <= SWIZZLE // 2 else 64
 
 
-def _fits(m: int, k: int, n: int) -> bool:
+def fits(m: int, k: int, n: int) -> bool:
+    """Whether ``m`` rows × ``n`` units (``k`` inputs) fill the kernel's tiles."""
     return m % TILE_M == 0 and n % _tile_n(k) == 0
 
 
@@ -94,14 +103,14 @@ def _kernel_batched(x: jax.Array, kernel: jax.Array, bias: jax.Array, activation
             plgpu.wgmma(acc, x_smem, w_smem)
             plgpu.wgmma_wait(delay)
 
-        plgpu.emit_pipeline(
+        plgpu.emit_pipeline(  # max_concurrent_steps: two K tiles in flight (capped at the step count)
             step,
             in_specs=[plgpu.BlockSpec((TILE_M, tile_k), lambda kk: (pm, kk), transforms=transforms,
                                       delay_release=delay),
                       plgpu.BlockSpec((tile_k, tile_n), lambda kk: (kk, pn), transforms=transforms,
                                       delay_release=delay)],
             grid=(k_steps,),
-            max_concurrent_steps=4 if k_steps == 1 else 2,
+            max_concurrent_steps=2,
         )(x_gmem.at[pb], w_gmem.at[pb])
         plgpu.wgmma_wait(0)
         plgpu.barrier_wait(bias_barrier)
@@ -129,7 +138,7 @@ def _batched(x, kernel, bias, dtype, activation, use_kernel):
     @jax.custom_batching.custom_vmap
     def layer(x, kernel, bias):
         _, m, k = x.shape
-        if use_kernel and _fits(m, k, kernel.shape[-1]):
+        if use_kernel and fits(m, k, kernel.shape[-1]):
             return _kernel_batched(x.astype(dtype), kernel.astype(dtype), bias.astype(jnp.float32), activation)
         return _reference_batched(x, kernel, bias, dtype, activation)
 
@@ -159,11 +168,11 @@ def hidden_layer(x: jax.Array, kernel: jax.Array, bias: jax.Array, *, dtype, act
     """
     if activation not in ACTIVATIONS:
         raise ValueError(f"activation must be one of {ACTIVATIONS}, got {activation!r}")
-    use = _on_hopper() if use_kernel is None else use_kernel
+    use = on_hopper() if use_kernel is None else use_kernel
 
     @jax.custom_batching.custom_vmap
     def layer(rows, kernel, bias):
-        if use and _fits(rows.shape[0], rows.shape[1], kernel.shape[-1]):
+        if use and fits(rows.shape[0], rows.shape[1], kernel.shape[-1]):
             return _batched(rows[None], kernel[None], bias[None], dtype, activation, True)[0]
         return reference(rows, kernel, bias, dtype, activation)
 
