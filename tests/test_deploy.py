@@ -130,20 +130,26 @@ def test_an_exported_controller_runs_the_closed_loop_beside_jax(tmp_path, capsys
     policy and its V); the StableHLO artifact is the program JAX runs, so its actions never part from JAX's and
     every per-episode verdict and return is the same."""
     out = tmp_path / "loop"
-    export_cli.main(["--out", str(out), "--controller", "policy", "--steps", "2", "--formats", "stablehlo",
-                     "--closed-loop-episodes", "1", "--verdict", "tiny", "--no-progress"])
+    argv = ["--out", str(out), "--controller", "policy", "--steps", "2", "--formats", "stablehlo",
+            "--closed-loop-episodes", "1", "--verdict", "tiny", "--no-progress", "--rounding-control"]
+    export_cli.main(argv)
     loop = json.loads((out / "results.json").read_text())["closed_loop"]
     assert loop["episodes"] == 1 and loop["verdict"]["hold_steps"] == 10
     row = loop["formats"]["stablehlo"]
     assert row["ok"] and row["verdict_differs"] == 0 and row["never_part"] == 1
     assert row["return_mean"] == loop["jax"]["return_mean"] > 0 and row["return_relative_difference"] == 0.0
-    assert "closed loop, 1 fresh verdict episodes" in capsys.readouterr().out and loop["episodes_read_back"] == 0
-    # every finished episode is on disk: --resume reads both back (bit for bit) instead of running them
-    assert len(list((out / export_cli.CLOSED_LOOP_CACHE).glob("*.npz"))) == 2
-    export_cli.main(["--out", str(out), "--controller", "policy", "--steps", "2", "--formats", "stablehlo",
-                     "--closed-loop-episodes", "1", "--verdict", "tiny", "--no-progress", "--resume"])
+    printed = capsys.readouterr().out
+    assert "closed loop, 1 fresh verdict episodes" in printed and loop["episodes_read_back"] == 0
+    # --rounding-control: JAX with its weights one step up runs the same episode, reported apart (not judged); a
+    # rounding-size change, so its actions are not JAX's
+    control = loop["rounding_control"]
+    assert "one float32 step" in control["what"] and "ok" not in control and "jax_one_ulp" in printed
+    assert control["never_part"] == 0 or control["max_action_difference_before_parting"] > 0
+    # every finished episode is on disk: --resume reads all three back (bit for bit) instead of running them
+    assert len(list((out / export_cli.CLOSED_LOOP_CACHE).glob("*.npz"))) == 3
+    export_cli.main([*argv, "--resume"])
     again = json.loads((out / "results.json").read_text())["closed_loop"]
-    assert "resumed: 2 finished closed-loop episodes" in capsys.readouterr().out and again.pop("episodes_read_back") == 2
+    assert "resumed: 3 finished closed-loop episodes" in capsys.readouterr().out and again.pop("episodes_read_back") == 3
     loop.pop("episodes_read_back")
     assert again == loop
     with pytest.raises(SystemExit, match="--planner needs --controller plan"):
@@ -151,9 +157,9 @@ def test_an_exported_controller_runs_the_closed_loop_beside_jax(tmp_path, capsys
     assert not (tmp_path / "bad").exists()
 
 
-def test_the_rounding_control_is_jax_with_every_weight_one_step_up(tmp_path, capsys):
-    """``--rounding-control``: JAX's own controller with its weights one float32 step up runs the same episodes
-    and is reported beside the runtimes (not judged): a rounding-size change, so its actions part from JAX's."""
+def test_the_rounding_control_moves_every_nonzero_weight_one_step_up():
+    """``nudged_params`` (``--rounding-control``): one float32 step up, exact zeros (a pruned unit's LayerNorm
+    scale) and non-float leaves unchanged."""
     params = {"w": np.array([1.0, -2.0, 5.0], np.float32), "b": {"c": np.array([3e-8], np.float32)},
               "scale": np.array([0.0, 0.5], np.float32), "steps": np.array([3], np.int32)}
     nudged = export_cli.nudged_params(params)
@@ -161,14 +167,6 @@ def test_the_rounding_control_is_jax_with_every_weight_one_step_up(tmp_path, cap
         assert np.all(n > p) and np.all(n - p <= np.abs(np.spacing(p)))  # one step up
     assert nudged["scale"][0] == 0.0 and nudged["scale"][1] > 0.5  # a pruned unit's zero scale stays zero
     assert nudged["steps"].dtype == np.int32 and nudged["steps"][0] == 3
-    out = tmp_path / "loop"
-    export_cli.main(["--out", str(out), "--controller", "policy", "--steps", "2", "--formats", "stablehlo",
-                     "--closed-loop-episodes", "1", "--verdict", "tiny", "--no-progress", "--rounding-control"])
-    loop = json.loads((out / "results.json").read_text())["closed_loop"]
-    control = loop["rounding_control"]
-    assert "one float32 step" in control["what"] and loop["formats"]["stablehlo"]["ok"] and "ok" not in control
-    assert control["never_part"] == 0 or control["max_action_difference_before_parting"] > 0  # not JAX's program
-    assert control["return_mean"] > 0 and "jax_one_ulp" in capsys.readouterr().out
 
 
 def test_a_closed_loop_verdict_flip_says_which_part_failed_on_each_side():
