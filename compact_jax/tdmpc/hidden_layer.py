@@ -132,6 +132,11 @@ def _kernel_batched(x: jax.Array, kernel: jax.Array, bias: jax.Array, activation
     )(x, kernel, bias)
 
 
+def _all_batched(axis_size: int, in_batched, *args) -> list[jax.Array]:
+    """A vmap rule's arguments with the unbatched ones broadcast along the new leading axis."""
+    return [a if batched else jnp.broadcast_to(a, (axis_size, *a.shape)) for a, batched in zip(args, in_batched)]
+
+
 def _batched(x, kernel, bias, dtype, activation, use_kernel):
     """``(B, M, K), (B, K, N), (B, N) → (B, M, N)``; vmapping it again folds the new axis into B."""
 
@@ -144,9 +149,8 @@ def _batched(x, kernel, bias, dtype, activation, use_kernel):
 
     @layer.def_vmap
     def _(axis_size, in_batched, x, kernel, bias):
-        x, kernel, bias = (a if batched else jnp.broadcast_to(a, (axis_size, *a.shape))
-                           for a, batched in zip((x, kernel, bias), in_batched))
-        merged = _batched(*(a.reshape(axis_size * a.shape[1], *a.shape[2:]) for a in (x, kernel, bias)),
+        merged = _batched(*(a.reshape(axis_size * a.shape[1], *a.shape[2:])
+                            for a in _all_batched(axis_size, in_batched, x, kernel, bias)),
                           dtype, activation, use_kernel)
         return merged.reshape(axis_size, -1, *merged.shape[1:]), True
 
@@ -181,9 +185,7 @@ def hidden_layer(x: jax.Array, kernel: jax.Array, bias: jax.Array, *, dtype, act
         if not (in_batched[1] or in_batched[2]):  # one layer for all: the new axis is more rows
             out = layer(rows.reshape(-1, rows.shape[-1]), kernel, bias)
             return out.reshape(axis_size, -1, out.shape[-1]), True
-        rows, kernel, bias = (a if batched else jnp.broadcast_to(a, (axis_size, *a.shape))
-                              for a, batched in zip((rows, kernel, bias), in_batched))
-        return _batched(rows, kernel, bias, dtype, activation, use), True
+        return _batched(*_all_batched(axis_size, in_batched, rows, kernel, bias), dtype, activation, use), True
 
     lead = x.shape[:-1]
     return layer(x.reshape(-1, x.shape[-1]), kernel, bias).reshape(*lead, kernel.shape[-1])
