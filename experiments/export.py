@@ -29,8 +29,8 @@ gives the same per-episode verdict (certified, settled) on every episode and a m
 and how far apart they were before, and for each episode whose verdict differs (``differing_episodes``) which part
 of the certificate failed on each side, V's largest rise and the step it settles at. For the planner this replaces
 the per-step bound as the pass/fail test (the per-step numbers are still reported); the policy keeps both.
-``--rounding-control`` adds JAX's own controller with every weight moved one float32 step (``nudged_params``) to the
-same episodes: a change of rounding size and nothing else, so the verdicts *it* flips against JAX are what rounding
+``--rounding-control`` adds JAX's own controller with every non-zero weight moved one float32 step
+(``nudged_params``) to the same episodes: a change of rounding size and nothing else, so the verdicts *it* flips against JAX are what rounding
 alone does to these episodes — the floor against which a runtime's flips are read (``results.json
 ["closed_loop"]["rounding_control"]``; reported, not a pass/fail test).
 """
@@ -243,7 +243,7 @@ def build_parser():
                      "closed loop: CPU threads of ONNX Runtime and IREE (default: this machine's cores; the "
                      "per-step parity check and the latency benchmark use 1)")
     p.add_argument("--rounding-control", action="store_true",
-                   help="closed loop: also run JAX with every weight one float32 step up (a rounding-size change "
+                   help="closed loop: also run JAX with every non-zero weight one float32 step up (a rounding-size change "
                         "of the same controller) on the same episodes, and report the verdicts it flips against JAX")
     p.add_argument("--resume", action="store_true",
                    help=f"closed loop: read back the episodes an earlier run of the same command finished "
