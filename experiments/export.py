@@ -24,13 +24,17 @@ cannot express an op of the controller stops the run with one ``error:`` line na
 
 Parity that means deployment (``--closed-loop-episodes K``, ``compact_jax.deploy.closed_loop``): every exported
 step runs as the env's controller on K fresh verdict episodes beside JAX's, and the run passes when each format
-gives the same per-episode verdict (certified, settled) on every episode and a mean return within
-``--return-tolerance`` of JAX's; ``results.json["closed_loop"]`` also says where the actions first part (> 1e-3)
-and how far apart they were before, and for each episode whose verdict differs (``differing_episodes``) which part
-of the certificate failed on each side, V's largest rise and the step it settles at. For the planner this replaces
-the per-step bound as the pass/fail test (the per-step numbers are still reported); the policy keeps both.
-``--rounding-control`` adds JAX's own controller with every non-zero weight moved one float32 step
-(``nudged_params``) to the same episodes: a change of rounding size and nothing else, so the verdicts *it* flips against JAX are what rounding
+gives the same verdict (certified, settled) as JAX at every start and a mean return within ``--return-tolerance``
+of JAX's. Two correct runtimes round differently and their trajectories part after a few steps, so where the
+first draws differ at a start, both sides replay it (``--verdict-draws``, each draw the weights moved one float32
+step at random) and the verdicts there differ only where the two sides' rates over their draws do (Fisher's exact
+test, ``closed_loop_parity``). ``results.json["closed_loop"]`` also says where the
+actions first part (> 1e-3) and how far apart they were before, and for each start whose first draws differ
+(``differing_episodes``) which part of the certificate failed on each side, V's largest rise, the step it settles
+at, and how many of each side's draws were certified. For the planner this replaces the per-step bound as the
+pass/fail test (the per-step numbers are still reported); the policy keeps both. ``--rounding-control`` adds JAX's
+own controller with every non-zero weight moved one float32 step (``nudged_params``) to the same episodes: a change
+of rounding size and nothing else, so the verdicts *it* flips against JAX are what rounding
 alone does to these episodes — the floor against which a runtime's flips are read (``results.json
 ["closed_loop"]["rounding_control"]``; reported, not a pass/fail test).
 """
@@ -62,7 +66,7 @@ from compact_jax.deploy.runtimes import load_controller_model, package_versions
 from compact_jax.io import atomic_savez, atomic_write_bytes, atomic_write_json, atomic_write_text
 from compact_jax.lyapunov.closed_loop import v_features, verdict_starts
 from compact_jax.lyapunov.io import load_criteria, load_lyapunov, lyapunov_path
-from compact_jax.lyapunov.verdict import VERDICT_PARTS, VerdictConfig, episode_verdict
+from compact_jax.lyapunov.verdict import VERDICT_PARTS, VerdictConfig, episode_verdict, same_rate_p
 from compact_jax.presets import from_preset, preset_names
 from compact_jax.search.cache import TraceCache, cached
 from compact_jax.search.planners import PLANNERS, planner_config
@@ -133,14 +137,14 @@ def export_all(step, example: list[np.ndarray], out: Path, formats, cross: list[
         artifacts["stablehlo"] = jax.export.deserialize(blob).call
     if "onnx" in formats:
         start = time.perf_counter()
-        model = export_onnx(step.fn, *example, input_names=step.input_names, output_names=step.output_names)
+        model = runtime_artifact("onnx", step, example)
         atomic_write_bytes(out / "controller.onnx", model)
         report["onnx"] = {"path": cli.display_path(out / "controller.onnx"), "bytes": len(model),
                           "export_s": time.perf_counter() - start, "runtime": "onnxruntime"}
         artifacts["onnx"] = model
     if "iree" in formats:
         start = time.perf_counter()
-        vmfb = compile_iree(exported)
+        vmfb = runtime_artifact("iree", step, example, exported)
         atomic_write_bytes(out / "controller.vmfb", vmfb)
         report["iree"] = {"path": cli.display_path(out / "controller.vmfb"), "bytes": len(vmfb), "target": "host",
                           "flags": IreeTarget.host().flags(), "export_s": time.perf_counter() - start,
@@ -157,6 +161,15 @@ def export_all(step, example: list[np.ndarray], out: Path, formats, cross: list[
 
 
 FORMAT_RUNTIMES = {"stablehlo": "jax", "onnx": "onnxruntime", "iree": "iree"}
+
+
+def runtime_artifact(fmt: str, step, example: list[np.ndarray], exported=None):
+    """What ``load_runtime(FORMAT_RUNTIMES[fmt], ...)`` runs of ``step``, in memory: the deserialised StableHLO's
+    ``call``, the ONNX model's bytes or the IREE module's (``exported``: the step's ``jax.export``, if made)."""
+    if fmt == "onnx":
+        return export_onnx(step.fn, *example, input_names=step.input_names, output_names=step.output_names)
+    exported = export_stablehlo(step.fn, *example) if exported is None else exported
+    return jax.export.deserialize(exported.serialize()).call if fmt == "stablehlo" else compile_iree(exported)
 
 
 def check_parity(artifacts: dict, inputs: list, reference: list) -> dict:
@@ -242,6 +255,11 @@ def build_parser():
     cli.add_positive(p, "--threads", os.cpu_count() or 1,
                      "closed loop: CPU threads of ONNX Runtime and IREE (default: this machine's cores; the "
                      "per-step parity check and the latency benchmark use 1)")
+    cli.add_positive(p, "--verdict-draws", 5,
+                     "closed loop: where a format's verdict at a start differs from JAX's, both replay it this many "
+                     "times in all, each draw the weights moved one float32 step at random, and the verdicts differ "
+                     "there only where the two sides' rates do (Fisher's exact test; default 5, at least 4; 1: the "
+                     "first draws alone decide)")
     p.add_argument("--rounding-control", action="store_true",
                    help="closed loop: also run JAX with every non-zero weight one float32 step up (a rounding-size change "
                         "of the same controller) on the same episodes, and report the verdicts it flips against JAX")
@@ -257,15 +275,17 @@ CLOSED_LOOP_STREAM = 11  # fold_in(key(seed), 11): the closed-loop parity's star
 CLOSED_LOOP_CACHE = "closed_loop_episodes"  # OUT/<this>/<digest>.npz: one finished episode of one runtime
 
 
-def nudged_params(params):
-    """Every non-zero floating weight moved one representable step towards +inf: the same controller up to a change
-    of rounding size (a relative 6e-8 to 1.2e-7 per float32 weight), for the rounding control. Exact zeros stay
-    zero: a pruned unit's zero LayerNorm scale is what marks it removed (``KeptUnitsLayerNorm``)."""
+def nudged_params(params, rng: np.random.Generator | None = None):
+    """Every non-zero floating weight moved one representable step — towards +inf (``rng`` None: the rounding
+    control), or up or down at random (``rng``: a closed-loop draw, ``closed_loop_parity``): the same controller up
+    to a change of rounding size (a relative 6e-8 to 1.2e-7 per float32 weight). Exact zeros stay zero: a pruned
+    unit's zero LayerNorm scale is what marks it removed (``KeptUnitsLayerNorm``)."""
     def nudge(w):
         w = np.asarray(w)
         if not np.issubdtype(w.dtype, np.floating):
             return w
-        return np.where(w == 0, w, np.nextafter(w, np.array(np.inf, w.dtype)))
+        towards = np.inf if rng is None else np.where(rng.random(w.shape) < 0.5, -np.inf, np.inf)
+        return np.where(w == 0, w, np.nextafter(w, np.asarray(towards, w.dtype)))
 
     return jax.tree.map(nudge, params)
 
@@ -273,16 +293,30 @@ def nudged_params(params):
 CONTROL = "jax_one_ulp"  # the rounding control's runtime name
 
 
-def closed_loop_parity(step, artifacts: dict, env, args, out: Path, program: tuple, control_step=None) -> dict:
+def closed_loop_parity(step, programs, env, args, out: Path, program: tuple) -> dict:
     """Every format's step as the controller of ``env`` on ``--closed-loop-episodes`` verdict episodes, and JAX's
-    (``jit`` of the step) on the same: per format, the episodes whose verdict (certified, settled) differs from
+    (``jit`` of the step) on the same: per format, the starts whose verdict (certified, settled) differs from
     JAX's, the mean returns and their relative difference, and where the actions first part (> 1e-3).
+    ``programs(draw)``: ``{name: make}`` of every side (``"jax"``, the formats, the rounding control), ``make()``
+    loading its runtime of that draw (0: the exported controller itself).
+
+    Two correct runtimes round differently, so their closed loops part after a few steps (3–66 on the Exp. II
+    planner) and a start whose V sits at a threshold can be certified on one trajectory and not on the other: the
+    first draw's verdict at such a start is rounding's, not the controller's. So where a side's first draw differs
+    from JAX's at a start, both replay it ``--verdict-draws`` − 1 more times — draw ``r`` each side's own program
+    made from the weights moved one float32 step up or down at random (``nudged_params``, the same directions on
+    both sides), on the same start, push and planner keys — and the start's verdicts differ only where the two
+    sides' certified (or settled) rates over their draws do, by Fisher's exact test at the verdict's confidence
+    (``draws_differ``). ``verdict_differs`` counts those starts, ``first_draw_verdict_differs`` the raw flips. An
+    export that changes the controller at a start fails there on every draw and is still caught (5 of 5 against 0
+    of 5: p = 0.008); a start that is a coin toss on either side (3 of 5 against 2 of 5) is not called a
+    difference.
 
     Each finished episode is stored (``OUT/closed_loop_episodes/``, ``search.cache.TraceCache``) under the digest
-    of what determines it: the format, the ``program`` it was exported from (params, config, controller, and the
-    exporters' and runtimes' versions), the threads, the start, push, keys and length, and V. Under the full
-    planner an episode is minutes of CPU, so ``--resume`` reads the finished ones back bit for bit and runs the
-    rest; a fresh run clears the folder."""
+    of what determines it: the side, the draw, the ``program`` it was exported from (params, config, controller,
+    and the exporters' and runtimes' versions), the threads, the start, push, keys and length, and V. Under the
+    full planner an episode is minutes of CPU, so ``--resume`` reads the finished ones back bit for bit and runs
+    the rest; a fresh run clears the folder."""
     dense = default_checkpoint_path() if args.dense is None else Path(args.dense)
     ref_cfg, ref = load_agent(dense)
     lyap_cfg, v_variables, meta = load_lyapunov(lyapunov_path(dense), ref_params=ref)
@@ -292,57 +326,77 @@ def closed_loop_parity(step, artifacts: dict, env, args, out: Path, program: tup
     starts, kicks, act_keys = verdict_starts(keys, verdict.kick)
     starts, kicks = np.asarray(starts), np.asarray(kicks)
     runner = EpisodeRunner(env, v_features(ref, v_variables, ref_cfg, lyap_cfg))
-    runs = {"jax": lambda: load_runtime("jax", step.fn),
-            **{fmt: (lambda fmt=fmt: load_runtime(FORMAT_RUNTIMES[fmt], artifacts[fmt], args.threads))
-               for fmt in FORMAT_RUNTIMES if fmt in artifacts},
-            **({} if control_step is None else {CONTROL: lambda: load_runtime("jax", control_step.fn)})}
+    makers = {0: programs(0)}
+    loaded = {}  # a runtime is loaded once, and only if one of its episodes is not stored
     cache = TraceCache(out / CLOSED_LOOP_CACHE)
     if not args.resume:
         cache.clear()  # a fresh run reads nothing of an older one
     task, length = env.episode_length, verdict.length(env.episode_length)
     shared = (v_variables, dataclasses.asdict(env.config), verdict.to_dict(), length)
-    judged, actions = {}, {}
-    with tqdm(total=len(runs) * len(keys), desc="closed loop", unit="episode", disable=args.no_progress) as bar:
-        for name, make in runs.items():
-            eps, run = [], None
-            for i in range(len(keys)):
-                def compute(i=i):
-                    nonlocal run
-                    run = make() if run is None else run  # loaded once, and only if an episode is not stored
-                    return runner.episode(step, run, starts[i], verdict.kick_step(task), float(kicks[i]),
-                                          act_keys[i], length)
-                threads = 0 if name in ("jax", "stablehlo", CONTROL) else args.threads
-                eps.append(cached(cache, ("closed-loop episode", name, *program, threads, starts[i], kicks[i],
-                                          act_keys[i], *shared), compute))
-                bar.update(1)
-            tr = {k: np.stack([e[k] for e in eps]) for k in eps[0]}
-            judged[name] = episode_verdict(tr["v"], tr["angle"], tr["velocity"], tr["reward"], tr["invalid"], criteria,
-                                           verdict, task)
-            actions[name] = tr["actions"]
+
+    def played(name: str, i: int, draw: int = 0) -> dict[str, np.ndarray]:
+        def compute():
+            if draw not in makers:
+                makers[draw] = programs(draw)
+            if (name, draw) not in loaded:
+                loaded[name, draw] = makers[draw][name]()
+            return runner.episode(step, loaded[name, draw], starts[i], verdict.kick_step(task), float(kicks[i]),
+                                  act_keys[i], length)
+        threads = 0 if name in ("jax", "stablehlo", CONTROL) else args.threads
+        return cached(cache, ("closed-loop episode", name, draw, args.seed, *program, threads, starts[i], kicks[i],
+                              act_keys[i], *shared), compute)
+
+    def judge(eps: list[dict]) -> dict[str, np.ndarray]:
+        tr = {k: np.stack([e[k] for e in eps]) for k in eps[0]}
+        return {**episode_verdict(tr["v"], tr["angle"], tr["velocity"], tr["reward"], tr["invalid"], criteria,
+                                  verdict, task), "actions": tr["actions"]}
+
+    judged = {}
+    names = list(makers[0])
+    with tqdm(total=len(names) * len(keys), desc="closed loop", unit="episode", disable=args.no_progress) as bar:
+        for name in names:
+            judged[name] = judge([played(name, i) for i in bar_range(bar, len(keys))])
     ref_j = judged["jax"]
+    # the starts a side's first draw flips against JAX's: both sides replay them with more rounding draws
+    flipped = {name: [int(i) for i in np.flatnonzero(verdicts_differ(ref_j, judged[name]))] for name in names
+               if name != "jax"}
+    replays = {("jax", i) for f in flipped.values() for i in f} | {(n, i) for n, f in flipped.items() for i in f}
+    more = args.verdict_draws - 1
+    draws = {}  # (name, start) -> {"certified", "settled"}: (verdict_draws,) booleans, the first draw first
+    with tqdm(total=more * len(replays), desc="replayed starts", unit="episode",
+              disable=args.no_progress or not more * len(replays)) as bar:
+        for name, i in sorted(replays):
+            extra = judge([played(name, i, r) for r in bar_range(bar, more, 1)]) if more else None
+            draws[name, i] = {k: np.concatenate([judged[name][k][i:i + 1]] + ([] if extra is None else [extra[k]]))
+                              for k in ("certified", "settled")}
     if cache.hits:
         print(f"resumed: {cache.hits} finished closed-loop episodes read back from {cache.root}")
     out = {"episodes": len(keys), "seed_stream": CLOSED_LOOP_STREAM, "verdict": verdict.to_dict(),
-           "return_tolerance": args.return_tolerance, "threads": args.threads, "episodes_read_back": cache.hits,
+           "verdict_draws": args.verdict_draws, "return_tolerance": args.return_tolerance, "threads": args.threads,
+           "episodes_read_back": cache.hits,
            "jax": {"certified": int(ref_j["certified"].sum()), "settled": int(ref_j["settled"].sum()),
                    "return_mean": float(ref_j["return"].mean())}, "formats": {}}
-    for name in runs:
+    for name in names:
         if name == "jax":
             continue
         j = judged[name]
         rel = abs(float(j["return"].mean()) - out["jax"]["return_mean"]) / max(abs(out["jax"]["return_mean"]), 1e-9)
-        parted = [first_divergence(actions[name][i], actions["jax"][i], 1e-3) for i in range(len(keys))]
+        parted = [first_divergence(j["actions"][i], ref_j["actions"][i], 1e-3) for i in range(len(keys))]
         differing = verdict_differences(ref_j, j, criteria.rise_tol, verdict.settle_by(task))
+        for d in differing:  # one draw a side: the flip is the verdict; more: the rates must differ
+            d["draws"] = (draws_differ(draws["jax", d["episode"]], draws[name, d["episode"]], verdict.confidence)
+                          if more else None)
         side = {
             "certified": int(j["certified"].sum()), "settled": int(j["settled"].sum()),
-            "verdict_differs": len(differing),
+            "verdict_differs": sum(d["draws"] is None or d["draws"]["differs"] for d in differing),
+            "first_draw_verdict_differs": len(differing),
             "differing_episodes": differing,
             "return_mean": float(j["return"].mean()), "return_relative_difference": rel,
             "episode_return_max_abs_difference": float(np.max(np.abs(j["return"] - ref_j["return"]))),
             "first_step_actions_part": parted,
             "never_part": int(sum(d is None for d in parted)),
             "max_action_difference_before_parting": max(
-                (float(np.max(np.abs(actions[name][i][:d] - actions["jax"][i][:d]))) for i, d in
+                (float(np.max(np.abs(j["actions"][i][:d] - ref_j["actions"][i][:d]))) for i, d in
                  enumerate(length if d is None else d for d in parted) if d > 0), default=0.0),
         }
         same = side["verdict_differs"] == 0 and rel <= args.return_tolerance
@@ -353,6 +407,35 @@ def closed_loop_parity(step, artifacts: dict, env, args, out: Path, program: tup
         else:
             out["formats"][name] = {**side, "ok": same}
     return out
+
+
+def bar_range(bar, n: int, start: int = 0):
+    """``range(start, start + n)``, one step of the progress ``bar`` per item."""
+    for i in range(start, start + n):
+        yield i
+        bar.update(1)
+
+
+def verdicts_differ(reference: dict, other: dict) -> np.ndarray:
+    """Per episode: the verdict (certified, settled) of two ``episode_verdict``s differs."""
+    return ((np.asarray(reference["certified"]) != np.asarray(other["certified"]))
+            | (np.asarray(reference["settled"]) != np.asarray(other["settled"])))
+
+
+def draws_differ(reference: dict[str, np.ndarray], other: dict[str, np.ndarray], confidence: float) -> dict:
+    """Two sides' draws at one start (``{"certified", "settled"}``: booleans, one per draw): how many of each were
+    certified and settled, and Fisher's exact p-value of each count against the other side's (``same_rate_p``);
+    ``differs``: either p-value is below ``1 − confidence`` — the rates differ, not just the draws."""
+    counts = {who: {"draws": len(d["certified"]), **{k: int(np.sum(d[k])) for k in ("certified", "settled")}}
+              for who, d in (("jax", reference), ("runtime", other))}
+    p = {k: same_rate_p(counts["jax"][k], counts["jax"]["draws"], counts["runtime"][k], counts["runtime"]["draws"])
+         for k in ("certified", "settled")}
+    return {**counts, "p": p, "differs": min(p.values()) < 1.0 - confidence}
+
+
+def draws_can_differ(draws: int, confidence: float) -> bool:
+    """Whether ``draws`` a side can ever show two rates apart (all certified against none, ``same_rate_p``)."""
+    return same_rate_p(draws, draws, 0, draws) < 1.0 - confidence
 
 
 def verdict_differences(reference: dict, other: dict, rise_tol: float, settle_by: int) -> list[dict]:
@@ -366,8 +449,7 @@ def verdict_differences(reference: dict, other: dict, rise_tol: float, settle_by
                 "failed": [k for k in VERDICT_PARTS if not judged[k][i]], "max_rise": float(judged["max_rise"][i]),
                 "violations": int(judged["violations"][i]), "settle_step": int(judged["settle_step"][i])}
 
-    differs = ((np.asarray(reference["certified"]) != np.asarray(other["certified"]))
-               | (np.asarray(reference["settled"]) != np.asarray(other["settled"])))
+    differs = verdicts_differ(reference, other)
     return [{"episode": int(i), "rise_tol": float(rise_tol), "settle_by": int(settle_by), "jax": side(reference, i),
              "runtime": side(other, i)} for i in np.flatnonzero(differs)]
 
@@ -377,6 +459,11 @@ def run(args) -> dict:
         raise ValueError("--cross-compile needs the iree format")
     if args.rounding_control and not args.closed_loop_episodes:
         raise ValueError("--rounding-control needs --closed-loop-episodes")
+    confidence = from_preset(VerdictConfig, args.verdict).confidence
+    if args.verdict_draws > 1 and not draws_can_differ(args.verdict_draws, confidence):
+        raise ValueError(f"--verdict-draws {args.verdict_draws} can never show two rates apart at "
+                         f"{100 * confidence:g} % (Fisher's exact test needs >= 4 draws a side); 1 lets the first "
+                         f"draws decide")
     missing = missing_runtimes([FORMAT_RUNTIMES[f] for f in args.formats])
     if missing:
         raise ValueError(f"missing packages {missing}: pip install 'compact_jax[deploy]'")
@@ -407,9 +494,19 @@ def run(args) -> dict:
     values = value_parity(cfg, params, observations, args.seed, args.formats) if plans else None
     program = (params, dataclasses.asdict(cfg), args.controller, package_versions(),  # what the artifacts are made of
                IreeTarget.host().flags())
-    control = controller_step(cfg, nudged_params(params), args.controller) if args.rounding_control else None
-    loop = (closed_loop_parity(step, artifacts, env, args, out, program, control) if args.closed_loop_episodes
-            else None)
+    def programs(draw: int) -> dict:
+        """Every side's runtime maker of closed-loop draw ``draw`` (``closed_loop_parity``): 0 the controller and its
+        artifacts as exported; ``r`` > 0 made anew from the weights nudged at random (seeded by ``--seed`` and r)."""
+        weights = params if draw == 0 else nudged_params(params, np.random.default_rng([args.seed, draw]))
+        own = step if draw == 0 else controller_step(cfg, weights, args.controller)
+        made = (lambda fmt: artifacts[fmt]) if draw == 0 else (lambda fmt: runtime_artifact(fmt, own, inputs[0]))
+        control = controller_step(cfg, nudged_params(weights), args.controller) if args.rounding_control else None
+        return {"jax": lambda: load_runtime("jax", own.fn),
+                **{fmt: (lambda fmt=fmt: load_runtime(FORMAT_RUNTIMES[fmt], made(fmt), args.threads))
+                   for fmt in FORMAT_RUNTIMES if fmt in artifacts},
+                **({} if control is None else {CONTROL: lambda: load_runtime("jax", control.fn)})}
+
+    loop = closed_loop_parity(step, programs, env, args, out, program) if args.closed_loop_episodes else None
     result = {
         "controller": args.controller,
         **({"planner": args.planner, "planner_settings": dataclasses.asdict(cfg.planner)}
@@ -453,11 +550,17 @@ def run(args) -> dict:
                   f"{r['return_mean']:.1f} ({100 * r['return_relative_difference']:.2f} % off), actions never part "
                   f"on {r['never_part']}/{loop['episodes']} -> {_loop_mark(fmt, r)}")
             for d in r["differing_episodes"]:  # which part of the certificate each side failed, and by how much
-                print(f"    episode {d['episode']}: " + "; ".join(
+                print(f"    episode {d['episode']}, first draw: " + "; ".join(
                     f"{who} {'certified' if e['certified'] else 'rejected (' + ', '.join(e['failed']) + ')'}, "
                     f"max rise {e['max_rise']:.2f}, V in band from step {e['settle_step']}"
                     for who, e in (("jax", d["jax"]), (fmt, d["runtime"])))
                       + f" (tau {d['rise_tol']:.2f}, in band by step {d['settle_by']})")
+                if d["draws"] is not None:
+                    c = d["draws"]
+                    print(f"      {c['jax']['draws']} rounding draws a side: certified jax {c['jax']['certified']}, "
+                          f"{fmt} {c['runtime']['certified']} (Fisher p {c['p']['certified']:.2f}); settled jax "
+                          f"{c['jax']['settled']}, {fmt} {c['runtime']['settled']} (p {c['p']['settled']:.2f}) -> "
+                          f"{'the rates differ' if c['differs'] else 'same rates'}")
     print(f"wrote {out / 'results.json'}")
     # a planning controller is judged by its behaviour in the loop where that was run (module docstring)
     failed = [f for f, r in report.items() if r.get("parity_ok") is False and not (plans and loop is not None)]

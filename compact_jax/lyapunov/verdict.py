@@ -27,7 +27,8 @@ return is > 0 (a loop that earns nothing is no controller). The physical truth (
 hinge angle: within 8° of upright from some step ≤ T through the whole hold, and again for the last
 ``criteria.hold`` steps after the kick.
 
-A fraction over ``n`` episodes is an estimate: ``clopper_pearson`` gives its exact two-sided 95 % interval, and a
+A fraction over ``n`` episodes is an estimate: ``clopper_pearson`` gives its exact two-sided 95 % interval (and
+``same_rate_p`` Fisher's exact test of two such fractions), and a
 controller is called **stable** only where the one-sided 95 % lower bound of its certified rate, on the starts where
 the dense loop is certified, is ≥ ``1 − risk`` (``stable_at_risk``); with no failure that needs
 ``episodes_for_risk(risk)`` episodes (59 at risk 0.05; 100/100 states "≥ 97.0 % at 95 % confidence").
@@ -150,6 +151,19 @@ def lower_bound(k: int, n: int, confidence: float = 0.95) -> float:
 def stable_at_risk(k: int, n: int, risk: float, confidence: float = 0.95) -> bool:
     """Stable: the one-sided lower bound (``lower_bound``) of the certified rate ``k / n`` clears ``1 − risk``."""
     return n > 0 and lower_bound(k, n, confidence) >= 1.0 - risk
+
+
+def same_rate_p(k1: int, n1: int, k2: int, n2: int) -> float:
+    """Two-sided p-value of Fisher's exact test that ``k1`` of ``n1`` and ``k2`` of ``n2`` come from one rate (1.0
+    where either ``n`` is 0): a small value says the two rates differ."""
+    from scipy.stats import fisher_exact
+
+    k1, n1, k2, n2 = int(k1), int(n1), int(k2), int(n2)
+    if min(n1, n2) < 0 or not (0 <= k1 <= n1 and 0 <= k2 <= n2):
+        raise ValueError(f"need 0 <= k <= n, got {k1}/{n1} and {k2}/{n2}")
+    if n1 == 0 or n2 == 0:
+        return 1.0
+    return float(fisher_exact([[k1, n1 - k1], [k2, n2 - k2]]).pvalue)
 
 
 def episodes_for_risk(risk: float, confidence: float = 0.95) -> int:
