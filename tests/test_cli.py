@@ -121,6 +121,8 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("experiments.return_bound", ["--compare", "BADTYPES"], r"\['seed', 'returns', 'integrator'\] have the wrong type"),
     ("experiments.export", ["--controller", "policy", "--planner", "light"], "--planner needs --controller plan"),
     ("experiments.export", ["--rounding-control"], "--rounding-control needs --closed-loop-episodes"),
+    ("experiments.export", ["--verdict-draws", "3"], "--verdict-draws 3 can never show two rates apart"),
+    ("experiments.export", ["--verdict-draws", "0"], "--verdict-draws: must be >= 1"),
     ("experiments.evaluate", ["--controller", "policy", "--checkpoint", "BADENV"], "its env block must be a dict"),
     ("benchmarks.env_throughput", ["--batch", "0"], "--batch: must be >= 1"),
     ("benchmarks.env_throughput", ["--steps", "-3"], "--steps: must be >= 1"),

@@ -145,11 +145,24 @@ def test_an_exported_controller_runs_the_closed_loop_beside_jax(tmp_path, capsys
     control = loop["rounding_control"]
     assert "one float32 step" in control["what"] and "ok" not in control and "jax_one_ulp" in printed
     assert control["never_part"] == 0 or control["max_action_difference_before_parting"] > 0
-    # every finished episode is on disk: --resume reads all three back (bit for bit) instead of running them
-    assert len(list((out / export_cli.CLOSED_LOOP_CACHE).glob("*.npz"))) == 3
+    # a start whose first draws differ is replayed on both sides with 4 more rounding draws each (on this CPU the
+    # control does flip the tiny verdict's episode); it counts as a difference only where the rates do
+    assert row["first_draw_verdict_differs"] == 0 and loop["verdict_draws"] == 5
+    flips = control["differing_episodes"]
+    assert control["first_draw_verdict_differs"] == len(flips) <= 1
+    for d in flips:
+        c = d["draws"]
+        assert c["jax"]["draws"] == c["runtime"]["draws"] == 5 and set(c["p"]) == {"certified", "settled"}
+        assert c["differs"] == (min(c["p"].values()) < 0.05) and "rounding draws a side" in printed
+        assert c["jax"]["certified"] + c["runtime"]["certified"] >= 1  # the first draws differ
+    assert control["verdict_differs"] == sum(d["draws"]["differs"] for d in flips)
+    # every finished episode is on disk: --resume reads all back (bit for bit) instead of running them
+    stored = 3 + 2 * 4 * len(flips)
+    assert len(list((out / export_cli.CLOSED_LOOP_CACHE).glob("*.npz"))) == stored
     export_cli.main([*argv, "--resume"])
     again = json.loads((out / "results.json").read_text())["closed_loop"]
-    assert "resumed: 3 finished closed-loop episodes" in capsys.readouterr().out and again.pop("episodes_read_back") == 3
+    assert (f"resumed: {stored} finished closed-loop episodes" in capsys.readouterr().out
+            and again.pop("episodes_read_back") == stored)
     loop.pop("episodes_read_back")
     assert again == loop
     with pytest.raises(SystemExit, match="--planner needs --controller plan"):
@@ -159,7 +172,8 @@ def test_an_exported_controller_runs_the_closed_loop_beside_jax(tmp_path, capsys
 
 def test_the_rounding_control_moves_every_nonzero_weight_one_step_up():
     """``nudged_params`` (``--rounding-control``): one float32 step up, exact zeros (a pruned unit's LayerNorm
-    scale) and non-float leaves unchanged."""
+    scale) and non-float leaves unchanged; with a generator (the closed loop's rounding draws) up or down at
+    random."""
     params = {"w": np.array([1.0, -2.0, 5.0], np.float32), "b": {"c": np.array([3e-8], np.float32)},
               "scale": np.array([0.0, 0.5], np.float32), "steps": np.array([3], np.int32)}
     nudged = export_cli.nudged_params(params)
@@ -167,6 +181,15 @@ def test_the_rounding_control_moves_every_nonzero_weight_one_step_up():
         assert np.all(n > p) and np.all(n - p <= np.abs(np.spacing(p)))  # one step up
     assert nudged["scale"][0] == 0.0 and nudged["scale"][1] > 0.5  # a pruned unit's zero scale stays zero
     assert nudged["steps"].dtype == np.int32 and nudged["steps"][0] == 3
+    # a closed-loop draw: each weight one step up or down at random, the same for the same seed
+    w = np.concatenate([np.linspace(-3.0, 3.0, 1000), [0.0]]).astype(np.float32)
+    draw = export_cli.nudged_params({"w": w, "scale": params["scale"]}, np.random.default_rng([0, 1]))
+    moved = draw["w"][w != 0]
+    assert np.all(np.nextafter(moved, w[w != 0]) == w[w != 0])  # exactly one float32 step from its weight
+    assert 400 < np.sum(moved > w[w != 0]) < 600 and np.all(draw["w"][w == 0] == 0) and draw["scale"][0] == 0.0
+    again = export_cli.nudged_params({"w": w, "scale": params["scale"]}, np.random.default_rng([0, 1]))["w"]
+    assert np.array_equal(again, draw["w"])
+    assert not np.array_equal(export_cli.nudged_params({"w": w}, np.random.default_rng([0, 2]))["w"], draw["w"])
 
 
 def test_a_closed_loop_verdict_flip_says_which_part_failed_on_each_side():
@@ -197,3 +220,19 @@ def test_a_closed_loop_verdict_flip_says_which_part_failed_on_each_side():
     assert flip["runtime"]["failed"] == ["v_held"] and flip["runtime"]["max_rise"] == pytest.approx(1.1)
     assert flip["runtime"]["violations"] == 1 and flip["settle_by"] == task + 1 == 21
     assert flip["rise_tol"] == 1.0 and export_cli.verdict_differences(jax_side, jax_side, 1.0, 21) == []
+
+
+def test_replayed_draws_are_a_difference_only_where_the_rates_differ():
+    """``draws_differ``: the replayed draws of a start whose first draws differ, counted per side and compared by
+    Fisher's exact test — consistent against never is a difference, a coin toss on both sides is not; and
+    ``--verdict-draws`` must be able to show one (``draws_can_differ``)."""
+    always, never = np.ones(5, bool), np.zeros(5, bool)
+    broken = export_cli.draws_differ({"certified": always, "settled": always},
+                                     {"certified": never, "settled": always}, 0.95)
+    assert broken["differs"] and broken["p"]["certified"] < 0.01 and broken["p"]["settled"] == 1.0
+    assert broken["jax"] == {"draws": 5, "certified": 5, "settled": 5} and broken["runtime"]["certified"] == 0
+    toss = np.array([1, 0, 1, 0, 1], bool)
+    same = export_cli.draws_differ({"certified": toss, "settled": always},
+                                   {"certified": ~toss, "settled": always}, 0.95)
+    assert not same["differs"] and same["jax"]["certified"] == 3 and same["runtime"]["certified"] == 2
+    assert export_cli.draws_can_differ(4, 0.95) and not export_cli.draws_can_differ(3, 0.95)

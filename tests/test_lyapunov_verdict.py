@@ -8,7 +8,7 @@ import pytest
 from compact_jax.lyapunov.metrics import StabilityCriteria
 from compact_jax.lyapunov.verdict import (VerdictConfig, clopper_pearson, episode_verdict, episodes_for_risk,
                                           local_spectral_radius, lower_bound, margin, margin_kicks, rate,
-                                          stable_at_risk)
+                                          same_rate_p, stable_at_risk)
 from compact_jax.search.boundary import bisect
 
 CRIT = StabilityCriteria(band=0.3, final=0.3, rise_tol=1.0, hold=20, v_scale=40.0)
@@ -89,6 +89,17 @@ def test_clopper_pearson_and_the_risk_rule():
     assert r["rate"] == 0.75 and r["interval"][0] < 0.75 < r["interval"][1]
     with pytest.raises(ValueError):
         clopper_pearson(5, 4)
+
+
+def test_fishers_exact_test_tells_two_rates_apart_only_on_evidence():
+    # 5 of 5 against 0 of 5: the hypergeometric probability of the table and its mirror, 2 / C(10, 5)
+    assert same_rate_p(5, 5, 0, 5) == pytest.approx(2 / math.comb(10, 5))
+    assert same_rate_p(3, 5, 2, 5) == pytest.approx(1.0)  # a coin toss on both sides
+    assert same_rate_p(3, 3, 0, 3) == pytest.approx(0.1)  # three draws a side can never reach 5 %
+    assert same_rate_p(4, 4, 0, 4) < 0.05 and same_rate_p(1, 1, 0, 1) == pytest.approx(1.0)
+    assert same_rate_p(0, 0, 3, 5) == 1.0
+    with pytest.raises(ValueError):
+        same_rate_p(6, 5, 0, 5)
 
 
 def test_margin_is_the_largest_kick_below_which_everything_recovered():
