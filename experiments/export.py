@@ -255,11 +255,11 @@ def build_parser():
     cli.add_positive(p, "--threads", os.cpu_count() or 1,
                      "closed loop: CPU threads of ONNX Runtime and IREE (default: this machine's cores; the "
                      "per-step parity check and the latency benchmark use 1)")
-    cli.add_positive(p, "--verdict-draws", 5,
+    cli.add_positive(p, "--verdict-draws", None,
                      "closed loop: where a format's verdict at a start differs from JAX's, both replay it this many "
                      "times in all, each draw the weights moved one float32 step at random, and the verdicts differ "
-                     "there only where the two sides' rates do (Fisher's exact test; default 5, at least 4; 1: the "
-                     "first draws alone decide)")
+                     "there only where the two sides' rates do (Fisher's exact test; default and least: 5 at 95 %% "
+                     "confidence; 1: the first draws alone decide)")
     p.add_argument("--rounding-control", action="store_true",
                    help="closed loop: also run JAX with every non-zero weight one float32 step up (a rounding-size change "
                         "of the same controller) on the same episodes, and report the verdicts it flips against JAX")
@@ -308,8 +308,8 @@ def closed_loop_parity(step, programs, env, args, out: Path, program: tuple) -> 
     both sides), on the same start, push and planner keys — and the start's verdicts differ only where the two
     sides' certified (or settled) rates over their draws do, by Fisher's exact test at the verdict's confidence
     (``draws_differ``). ``verdict_differs`` counts those starts, ``first_draw_verdict_differs`` the raw flips. An
-    export that changes the controller at a start fails there on every draw and is still caught (5 of 5 against 0
-    of 5: p = 0.008); a start that is a coin toss on either side (3 of 5 against 2 of 5) is not called a
+    export that changes the verdict at a start where JAX's is robust is still caught (5 of 5 against 0 of 5: p =
+    0.008); a start that is a coin toss on either side (3 of 5 against 2 of 5) is not called a
     difference.
 
     Each finished episode is stored (``OUT/closed_loop_episodes/``, ``search.cache.TraceCache``) under the digest
@@ -365,10 +365,9 @@ def closed_loop_parity(step, programs, env, args, out: Path, program: tuple) -> 
     draws = {}  # (name, start) -> {"certified", "settled"}: (verdict_draws,) booleans, the first draw first
     with tqdm(total=more * len(replays), desc="replayed starts", unit="episode",
               disable=args.no_progress or not more * len(replays)) as bar:
-        for name, i in sorted(replays):
-            extra = judge([played(name, i, r) for r in bar_range(bar, more, 1)]) if more else None
-            draws[name, i] = {k: np.concatenate([judged[name][k][i:i + 1]] + ([] if extra is None else [extra[k]]))
-                              for k in ("certified", "settled")}
+        for name, i in sorted(replays) if more else ():
+            extra = judge([played(name, i, r) for r in bar_range(bar, more, 1)])
+            draws[name, i] = {k: np.concatenate([judged[name][k][i:i + 1], extra[k]]) for k in ("certified", "settled")}
     if cache.hits:
         print(f"resumed: {cache.hits} finished closed-loop episodes read back from {cache.root}")
     out = {"episodes": len(keys), "seed_stream": CLOSED_LOOP_STREAM, "verdict": verdict.to_dict(),
@@ -425,17 +424,24 @@ def verdicts_differ(reference: dict, other: dict) -> np.ndarray:
 def draws_differ(reference: dict[str, np.ndarray], other: dict[str, np.ndarray], confidence: float) -> dict:
     """Two sides' draws at one start (``{"certified", "settled"}``: booleans, one per draw): how many of each were
     certified and settled, and Fisher's exact p-value of each count against the other side's (``same_rate_p``);
-    ``differs``: either p-value is below ``1 − confidence`` — the rates differ, not just the draws."""
+    ``differs``: a p-value is below ``(1 − confidence) / 2`` (Bonferroni over the two rates) — the rates differ,
+    not just the draws. The draws are paired (draw ``r`` has the same weights on both sides), which Fisher's test
+    ignores: that makes it conservative, never eager."""
     counts = {who: {"draws": len(d["certified"]), **{k: int(np.sum(d[k])) for k in ("certified", "settled")}}
               for who, d in (("jax", reference), ("runtime", other))}
     p = {k: same_rate_p(counts["jax"][k], counts["jax"]["draws"], counts["runtime"][k], counts["runtime"]["draws"])
          for k in ("certified", "settled")}
-    return {**counts, "p": p, "differs": min(p.values()) < 1.0 - confidence}
+    return {**counts, "p": p, "differs": min(p.values()) < (1.0 - confidence) / 2}
 
 
-def draws_can_differ(draws: int, confidence: float) -> bool:
-    """Whether ``draws`` a side can ever show two rates apart (all certified against none, ``same_rate_p``)."""
-    return same_rate_p(draws, draws, 0, draws) < 1.0 - confidence
+def fewest_draws(confidence: float) -> int:
+    """The fewest draws a side with which ``draws_differ`` can ever call two rates apart (all certified against
+    none): 5 at 95 %."""
+    n = 1
+    while not draws_differ({"certified": np.ones(n, bool), "settled": np.ones(n, bool)},
+                           {"certified": np.zeros(n, bool), "settled": np.ones(n, bool)}, confidence)["differs"]:
+        n += 1
+    return n
 
 
 def verdict_differences(reference: dict, other: dict, rise_tol: float, settle_by: int) -> list[dict]:
@@ -459,11 +465,13 @@ def run(args) -> dict:
         raise ValueError("--cross-compile needs the iree format")
     if args.rounding_control and not args.closed_loop_episodes:
         raise ValueError("--rounding-control needs --closed-loop-episodes")
-    confidence = from_preset(VerdictConfig, args.verdict).confidence
-    if args.verdict_draws > 1 and not draws_can_differ(args.verdict_draws, confidence):
-        raise ValueError(f"--verdict-draws {args.verdict_draws} can never show two rates apart at "
-                         f"{100 * confidence:g} % (Fisher's exact test needs >= 4 draws a side); 1 lets the first "
-                         f"draws decide")
+    if args.verdict_draws is not None and not args.closed_loop_episodes:
+        raise ValueError("--verdict-draws needs --closed-loop-episodes")
+    fewest = fewest_draws(from_preset(VerdictConfig, args.verdict).confidence)
+    args.verdict_draws = fewest if args.verdict_draws is None else args.verdict_draws
+    if 1 < args.verdict_draws < fewest:
+        raise ValueError(f"--verdict-draws {args.verdict_draws} can never show two rates apart (Fisher's exact test "
+                         f"at the verdict's confidence needs >= {fewest} draws a side); 1 lets the first draws decide")
     missing = missing_runtimes([FORMAT_RUNTIMES[f] for f in args.formats])
     if missing:
         raise ValueError(f"missing packages {missing}: pip install 'compact_jax[deploy]'")

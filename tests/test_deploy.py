@@ -125,7 +125,7 @@ def test_cli_exports_a_saved_agent_and_rejects_bad_input(tmp_path, capsys):
     assert "stablehlo" in capsys.readouterr().out
 
 
-def test_an_exported_controller_runs_the_closed_loop_beside_jax(tmp_path, capsys):
+def test_an_exported_controller_runs_the_closed_loop_beside_jax(tmp_path, capsys, monkeypatch):
     """``--closed-loop-episodes``: the exported step drives the real env through verdict episodes (the shipped
     policy and its V); the StableHLO artifact is the program JAX runs, so its actions never part from JAX's and
     every per-episode verdict and return is the same."""
@@ -153,8 +153,8 @@ def test_an_exported_controller_runs_the_closed_loop_beside_jax(tmp_path, capsys
     for d in flips:
         c = d["draws"]
         assert c["jax"]["draws"] == c["runtime"]["draws"] == 5 and set(c["p"]) == {"certified", "settled"}
-        assert c["differs"] == (min(c["p"].values()) < 0.05) and "rounding draws a side" in printed
-        assert c["jax"]["certified"] + c["runtime"]["certified"] >= 1  # the first draws differ
+        assert c["differs"] == (min(c["p"].values()) < 0.025) and "rounding draws a side" in printed
+        assert (d["jax"]["certified"], d["jax"]["settled"]) != (d["runtime"]["certified"], d["runtime"]["settled"])
     assert control["verdict_differs"] == sum(d["draws"]["differs"] for d in flips)
     # every finished episode is on disk: --resume reads all back (bit for bit) instead of running them
     stored = 3 + 2 * 4 * len(flips)
@@ -165,6 +165,19 @@ def test_an_exported_controller_runs_the_closed_loop_beside_jax(tmp_path, capsys
             and again.pop("episodes_read_back") == stored)
     loop.pop("episodes_read_back")
     assert again == loop
+    # the replays themselves, whatever this CPU's rounding flips: every first draw called a flip, so every side
+    # replays the start with 4 rounding draws; the StableHLO artifact of each draw is JAX's program of the same
+    # weights, so its draws are JAX's, verdict for verdict, and the rates cannot differ
+    monkeypatch.setattr(export_cli, "verdicts_differ", lambda a, b: np.ones(np.shape(a["certified"]), bool))
+    forced = tmp_path / "forced"
+    export_cli.main([*argv[2:], "--out", str(forced)])
+    loop = json.loads((forced / "results.json").read_text())["closed_loop"]
+    (d,) = loop["formats"]["stablehlo"]["differing_episodes"]
+    assert d["draws"]["jax"] == d["draws"]["runtime"] and d["draws"]["jax"]["draws"] == 5
+    assert d["draws"]["p"] == {"certified": 1.0, "settled": 1.0} and not d["draws"]["differs"]
+    assert loop["formats"]["stablehlo"]["first_draw_verdict_differs"] == 1 and loop["formats"]["stablehlo"]["ok"]
+    assert loop["rounding_control"]["differing_episodes"][0]["draws"]["jax"] == d["draws"]["jax"]
+    assert len(list((forced / export_cli.CLOSED_LOOP_CACHE).glob("*.npz"))) == 3 + 3 * 4  # JAX, StableHLO, control
     with pytest.raises(SystemExit, match="--planner needs --controller plan"):
         export_cli.main(["--out", str(tmp_path / "bad"), "--planner", "light"])
     assert not (tmp_path / "bad").exists()
@@ -185,11 +198,12 @@ def test_the_rounding_control_moves_every_nonzero_weight_one_step_up():
     w = np.concatenate([np.linspace(-3.0, 3.0, 1000), [0.0]]).astype(np.float32)
     draw = export_cli.nudged_params({"w": w, "scale": params["scale"]}, np.random.default_rng([0, 1]))
     moved = draw["w"][w != 0]
-    assert np.all(np.nextafter(moved, w[w != 0]) == w[w != 0])  # exactly one float32 step from its weight
+    assert np.all(moved != w[w != 0]) and np.all(np.nextafter(moved, w[w != 0]) == w[w != 0])  # one step away
     assert 400 < np.sum(moved > w[w != 0]) < 600 and np.all(draw["w"][w == 0] == 0) and draw["scale"][0] == 0.0
     again = export_cli.nudged_params({"w": w, "scale": params["scale"]}, np.random.default_rng([0, 1]))["w"]
     assert np.array_equal(again, draw["w"])
-    assert not np.array_equal(export_cli.nudged_params({"w": w}, np.random.default_rng([0, 2]))["w"], draw["w"])
+    other = export_cli.nudged_params({"w": w, "scale": params["scale"]}, np.random.default_rng([0, 2]))["w"]
+    assert not np.array_equal(other, draw["w"])
 
 
 def test_a_closed_loop_verdict_flip_says_which_part_failed_on_each_side():
@@ -225,7 +239,7 @@ def test_a_closed_loop_verdict_flip_says_which_part_failed_on_each_side():
 def test_replayed_draws_are_a_difference_only_where_the_rates_differ():
     """``draws_differ``: the replayed draws of a start whose first draws differ, counted per side and compared by
     Fisher's exact test — consistent against never is a difference, a coin toss on both sides is not; and
-    ``--verdict-draws`` must be able to show one (``draws_can_differ``)."""
+    ``--verdict-draws`` must be able to show one (``fewest_draws``: 5 at 95 %, Bonferroni over the two rates)."""
     always, never = np.ones(5, bool), np.zeros(5, bool)
     broken = export_cli.draws_differ({"certified": always, "settled": always},
                                      {"certified": never, "settled": always}, 0.95)
@@ -235,4 +249,4 @@ def test_replayed_draws_are_a_difference_only_where_the_rates_differ():
     same = export_cli.draws_differ({"certified": toss, "settled": always},
                                    {"certified": ~toss, "settled": always}, 0.95)
     assert not same["differs"] and same["jax"]["certified"] == 3 and same["runtime"]["certified"] == 2
-    assert export_cli.draws_can_differ(4, 0.95) and not export_cli.draws_can_differ(3, 0.95)
+    assert export_cli.fewest_draws(0.95) == 5 and export_cli.fewest_draws(0.9) == 4
