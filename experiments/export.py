@@ -300,7 +300,7 @@ def closed_loop_parity(step, programs, env, args, out: Path, program: tuple) -> 
     ``programs(draw)``: ``{name: make}`` of every side (``"jax"``, the formats, the rounding control), ``make()``
     loading its runtime of that draw (0: the exported controller itself).
 
-    Two correct runtimes round differently, so their closed loops part after a few steps (3–66 on the Exp. II
+    Two correct runtimes round differently, so their closed loops part after a few steps (1–66 on the Exp. II
     planner) and a start whose V sits at a threshold can be certified on one trajectory and not on the other: the
     first draw's verdict at such a start is rounding's, not the controller's. So where a side's first draw differs
     from JAX's at a start, both replay it ``--verdict-draws`` − 1 more times — draw ``r`` each side's own program

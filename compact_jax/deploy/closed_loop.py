@@ -5,7 +5,8 @@ A per-step bound on the planner's outputs is the wrong test of an export: float3
 mean by 1e-4 on some steps. What must match is the controller's *behaviour*: run the exported step — whatever
 runtime executes it — as the controller of the real env, on the same verdict episodes as JAX
 (``lyapunov.closed_loop.kicked_episode``: the task's start, the hold, the push), and compare the per-episode
-verdicts and returns.
+verdicts and returns. Two correct runtimes part after a few steps, so ``experiments.export`` replays a start
+whose first draws differ with rounding draws on both sides (its ``closed_loop_parity``).
 
 ``runtime_episode`` is ``kicked_episode`` with the control step in a host loop (one ``run(*inputs)`` call per
 agent step, as a robot runs it): the env, the push and V's features are jitted, the controller is the runtime's.
