@@ -26,8 +26,8 @@ Parity that means deployment (``--closed-loop-episodes K``, ``compact_jax.deploy
 step runs as the env's controller on K fresh verdict episodes beside JAX's, and the run passes when each format
 gives the same verdict (certified, settled) as JAX at every start and a mean return within ``--return-tolerance``
 of JAX's. Two correct runtimes round differently and their trajectories part after a few steps, so where the
-first draws differ at a start, both sides replay it (``--verdict-draws``, each draw the weights moved one float32
-step at random) and the verdicts there differ only where the two sides' rates over their draws do (Fisher's exact
+first draws differ at a start, both sides replay it (``--verdict-draws``, each draw the weights moved a few float32
+steps at random, as far as the planner's values move under the farthest format's rounding: ``--draw-steps``) and the verdicts there differ only where the two sides' rates over their draws do (Fisher's exact
 test, ``closed_loop_parity``). ``results.json["closed_loop"]`` also says where the
 actions first part (> 1e-3) and how far apart they were before, and for each start whose first draws differ
 (``differing_episodes``) which part of the certificate failed on each side, V's largest rise, the step it settles
@@ -191,15 +191,24 @@ def value_parity(cfg, params, observations: np.ndarray, seed: int, formats) -> d
     n, k = pc.num_samples + pc.num_pi_trajs, pc.num_elites
     model = TOLD(cfg.model)
 
+    def values_of(weights, obs, actions, key_data):
+        z = model.apply(weights, obs, method=TOLD.encode)
+        return sequence_values(weights, z, actions, jax.random.wrap_key_data(key_data), cfg)
+
     def values(obs, actions, key_data):
-        z = model.apply(params, obs, method=TOLD.encode)
-        return sequence_values(params, z, actions, jax.random.wrap_key_data(key_data), cfg)
+        return values_of(params, obs, actions, key_data)
+
+    def relative_difference(got, reference):
+        return float(max(np.max(np.abs(g - r) / np.maximum(np.abs(r), 1.0)) for g, r in zip(got, reference)))
 
     rng = np.random.default_rng(seed)
     keys = key_sequence(seed + 1, len(observations))
     inputs = [[o, rng.uniform(-1.0, 1.0, (pc.horizon, n, cfg.model.action_dim)).astype(np.float32), key]
               for o, key in zip(observations, keys)]
     reference = [np.asarray(v) for v in map(jax.jit(values), *zip(*inputs))]
+    jitted = jax.jit(values_of)
+    nudged = [relative_difference([np.asarray(jitted(w, *x)) for x in inputs], reference) for w in
+              (nudged_params(params, np.random.default_rng([seed, VALUE_PARITY_STREAM, s]), s) for s in DRAW_STEPS)]
     exported = export_stablehlo(values, *inputs[0])
     build = {"stablehlo": lambda: exported.call, "onnx": lambda: export_onnx(values, *inputs[0]),
              "iree": lambda: compile_iree(exported)}
@@ -207,7 +216,10 @@ def value_parity(cfg, params, observations: np.ndarray, seed: int, formats) -> d
     gaps = np.array([r[k - 1] - r[k] for r in ranked]) if k < n else np.full(len(ranked), np.inf)
     out = {"sequences": n, "observations": len(observations), "elites": k,
            "value_scale": float(np.median(np.abs(np.concatenate(reference)))),
-           "elite_boundary_gap": {"min": float(gaps.min()), "median": float(np.median(gaps))}, "formats": {}}
+           "elite_boundary_gap": {"min": float(gaps.min()), "median": float(np.median(gaps))},
+           # how far JAX's own values move when every weight is nudged s float32 steps at random: the scale a
+           # closed-loop draw's nudge is calibrated on (calibrated_draw_steps)
+           "rounding_scale": {"steps": list(DRAW_STEPS), "max_relative_difference": nudged}, "formats": {}}
     elite_set = [set(np.argsort(-v, kind="stable")[:k]) for v in reference]
     for fmt in formats:
         run = load_runtime(FORMAT_RUNTIMES[fmt], build[fmt]())
@@ -215,8 +227,7 @@ def value_parity(cfg, params, observations: np.ndarray, seed: int, formats) -> d
         diff = differences([[r] for r in reference], [[g] for g in got])[:, 0]
         out["formats"][fmt] = {
             "max_abs_difference": float(diff.max()),
-            "max_relative_difference": float(max(np.max(np.abs(g - r) / np.maximum(np.abs(r), 1.0))
-                                                 for g, r in zip(got, reference))),
+            "max_relative_difference": relative_difference(got, reference),
             "observations_gap_below_difference": int((gaps <= diff).sum()),
             "elite_set_differs": int(sum(set(np.argsort(-g, kind="stable")[:k]) != e for g, e in zip(got, elite_set))),
         }
@@ -257,9 +268,13 @@ def build_parser():
                      "per-step parity check and the latency benchmark use 1)")
     cli.add_positive(p, "--verdict-draws", None,
                      "closed loop: where a format's verdict at a start differs from JAX's, both replay it this many "
-                     "times in all, each draw the weights moved one float32 step at random, and the verdicts differ "
-                     "there only where the two sides' rates do (Fisher's exact test; default and least: 5 at 95 %% "
-                     "confidence; 1: the first draws alone decide)")
+                     "times in all, each draw the weights moved --draw-steps float32 steps at random, and the "
+                     "verdicts differ there only where the two sides' rates do (Fisher's exact test; default and "
+                     "least: 5 at 95 %% confidence; 1: the first draws alone decide)")
+    cli.add_positive(p, "--draw-steps", None,
+                     "closed loop: float32 steps each weight of a replayed draw is moved (default: calibrated, the "
+                     f"fewest of {', '.join(map(str, DRAW_STEPS))} that move the planner's Eq. 6 values as far as the "
+                     "farthest format's rounding does; 1 for the policy)")
     p.add_argument("--rounding-control", action="store_true",
                    help="closed loop: also run JAX with every non-zero weight one float32 step up (a rounding-size change "
                         "of the same controller) on the same episodes, and report the verdicts it flips against JAX")
@@ -272,28 +287,50 @@ def build_parser():
 
 
 CLOSED_LOOP_STREAM = 11  # fold_in(key(seed), 11): the closed-loop parity's starts, apart from the search's streams
+VALUE_PARITY_STREAM = 12  # default_rng([seed, 12, steps]): value_parity's calibration nudges, apart from the draws'
 CLOSED_LOOP_CACHE = "closed_loop_episodes"  # OUT/<this>/<digest>.npz: one finished episode of one runtime
 
 
-def nudged_params(params, rng: np.random.Generator | None = None):
-    """Every non-zero floating weight moved one representable step — towards +inf (``rng`` None: the rounding
+def nudged_params(params, rng: np.random.Generator | None = None, steps: int = 1):
+    """Every non-zero floating weight moved ``steps`` representable steps — towards +inf (``rng`` None: the rounding
     control), or up or down at random (``rng``: a closed-loop draw, ``closed_loop_parity``): the same controller up
-    to a change of rounding size (a relative 6e-8 to 1.2e-7 per float32 weight). Exact zeros stay zero: a pruned
-    unit's zero LayerNorm scale is what marks it removed (``KeptUnitsLayerNorm``)."""
+    to a change of rounding size (a relative 6e-8 to 1.2e-7 per float32 weight and step). Exact zeros stay zero,
+    and no weight is moved onto zero: a pruned unit's zero LayerNorm scale is what marks it removed
+    (``KeptUnitsLayerNorm``)."""
     def nudge(w):
         w = np.asarray(w)
         if not np.issubdtype(w.dtype, np.floating):
             return w
-        towards = np.inf if rng is None else np.where(rng.random(w.shape) < 0.5, -np.inf, np.inf)
-        return np.where(w == 0, w, np.nextafter(w, np.asarray(towards, w.dtype)))
+        towards = np.asarray(np.inf if rng is None else np.where(rng.random(w.shape) < 0.5, -np.inf, np.inf), w.dtype)
+        out = w
+        for _ in range(steps):
+            moved = np.nextafter(out, towards)
+            out = np.where(moved == 0, out, moved)
+        return np.where(w == 0, w, out)
 
     return jax.tree.map(nudge, params)
+
+
+DRAW_STEPS = (1, 2, 4, 8, 16, 32, 64)  # the draws' weight nudges tried, in float32 steps; 64 is a relative ~1e-5
+
+
+def calibrated_draw_steps(values: dict | None) -> int:
+    """The float32 steps of a closed-loop draw's weight nudge (``closed_loop_parity``): the fewest in ``DRAW_STEPS``
+    whose nudged JAX moves Eq. 6's values at least as far as the farthest format's do (``value_parity``'s
+    ``rounding_scale``), so a draw perturbs the planner as much as an export's own rounding does; at most the
+    largest (beyond it the difference is no longer rounding's, and the per-step numbers say so). 1 without
+    values (the policy)."""
+    if values is None:
+        return 1
+    target = max(v["max_relative_difference"] for v in values["formats"].values())
+    scale = values["rounding_scale"]
+    return next((s for s, d in zip(scale["steps"], scale["max_relative_difference"]) if d >= target), scale["steps"][-1])
 
 
 CONTROL = "jax_one_ulp"  # the rounding control's runtime name
 
 
-def closed_loop_parity(step, programs, env, args, out: Path, program: tuple) -> dict:
+def closed_loop_parity(step, programs, env, args, out: Path, program: tuple, draw_steps: int = 1) -> dict:
     """Every format's step as the controller of ``env`` on ``--closed-loop-episodes`` verdict episodes, and JAX's
     (``jit`` of the step) on the same: per format, the starts whose verdict (certified, settled) differs from
     JAX's, the mean returns and their relative difference, and where the actions first part (> 1e-3).
@@ -304,13 +341,17 @@ def closed_loop_parity(step, programs, env, args, out: Path, program: tuple) -> 
     planner) and a start whose V sits at a threshold can be certified on one trajectory and not on the other: the
     first draw's verdict at such a start is rounding's, not the controller's. So where a side's first draw differs
     from JAX's at a start, both replay it ``--verdict-draws`` − 1 more times — draw ``r`` each side's own program
-    made from the weights moved one float32 step up or down at random (``nudged_params``, the same directions on
-    both sides), on the same start, push and planner keys — and the start's verdicts differ only where the two
+    made from the weights moved ``draw_steps`` float32 steps up or down at random (``nudged_params``, the same
+    directions on both sides), on the same start, push and planner keys — and the start's verdicts differ only where the two
     sides' certified (or settled) rates over their draws do, by Fisher's exact test at the verdict's confidence
     (``draws_differ``). ``verdict_differs`` counts those starts, ``first_draw_verdict_differs`` the raw flips. An
     export that changes the verdict at a start where JAX's is robust is still caught (5 of 5 against 0 of 5: p =
     0.008); a start that is a coin toss on either side (3 of 5 against 2 of 5) is not called a
-    difference.
+    difference. The draws must perturb the planner as much as an export's own rounding does, or a start that the
+    export's rounding decides looks robust on both sides: a one-step nudge moves the Exp. I planner's Eq. 6 values
+    by a relative 0.8–1.3e-6, IREE's rounding by 2.1e-6, ONNX Runtime's by 1.2e-6 (and at one-step draws one start
+    was certified on 0 of 5 JAX draws and 5 of 5 IREE draws). So ``draw_steps`` is calibrated on those values
+    (``calibrated_draw_steps``).
 
     Each finished episode is stored (``OUT/closed_loop_episodes/``, ``search.cache.TraceCache``) under the digest
     of what determines it: the side, the draw, the ``program`` it was exported from (params, config, controller,
@@ -343,8 +384,9 @@ def closed_loop_parity(step, programs, env, args, out: Path, program: tuple) -> 
             return runner.episode(step, loaded[name, draw], starts[i], verdict.kick_step(task), float(kicks[i]),
                                   act_keys[i], length)
         threads = 0 if name in ("jax", "stablehlo", CONTROL) else args.threads
-        return cached(cache, ("closed-loop episode", name, draw, args.seed, *program, threads, starts[i], kicks[i],
-                              act_keys[i], *shared), compute)
+        nudge = draw_steps if draw else 0
+        return cached(cache, ("closed-loop episode", name, draw, nudge, args.seed, *program, threads, starts[i],
+                              kicks[i], act_keys[i], *shared), compute)
 
     def judge(eps: list[dict]) -> dict[str, np.ndarray]:
         tr = {k: np.stack([e[k] for e in eps]) for k in eps[0]}
@@ -371,7 +413,8 @@ def closed_loop_parity(step, programs, env, args, out: Path, program: tuple) -> 
     if cache.hits:
         print(f"resumed: {cache.hits} finished closed-loop episodes read back from {cache.root}")
     out = {"episodes": len(keys), "seed_stream": CLOSED_LOOP_STREAM, "verdict": verdict.to_dict(),
-           "verdict_draws": args.verdict_draws, "return_tolerance": args.return_tolerance, "threads": args.threads,
+           "verdict_draws": args.verdict_draws, "draw_steps": draw_steps, "return_tolerance": args.return_tolerance,
+           "threads": args.threads,
            "episodes_read_back": cache.hits,
            "jax": {"certified": int(ref_j["certified"].sum()), "settled": int(ref_j["settled"].sum()),
                    "return_mean": float(ref_j["return"].mean())}, "formats": {}}
@@ -467,6 +510,8 @@ def run(args) -> dict:
         raise ValueError("--rounding-control needs --closed-loop-episodes")
     if args.verdict_draws is not None and not args.closed_loop_episodes:
         raise ValueError("--verdict-draws needs --closed-loop-episodes")
+    if args.draw_steps is not None and not args.closed_loop_episodes:
+        raise ValueError("--draw-steps needs --closed-loop-episodes")
     fewest = fewest_draws(from_preset(VerdictConfig, args.verdict).confidence)
     args.verdict_draws = fewest if args.verdict_draws is None else args.verdict_draws
     if 1 < args.verdict_draws < fewest:
@@ -500,12 +545,13 @@ def run(args) -> dict:
                  **{f"jax_{n}": np.stack([y[i] for y in reference]) for i, n in enumerate(step.output_names)})
     plans = controller_kind(args.controller).plans
     values = value_parity(cfg, params, observations, args.seed, args.formats) if plans else None
+    draw_steps = calibrated_draw_steps(values) if args.draw_steps is None else args.draw_steps
     program = (params, dataclasses.asdict(cfg), args.controller, package_versions(),  # what the artifacts are made of
                IreeTarget.host().flags())
     def programs(draw: int) -> dict:
         """Every side's runtime maker of closed-loop draw ``draw`` (``closed_loop_parity``): 0 the controller and its
         artifacts as exported; ``r`` > 0 made anew from the weights nudged at random (seeded by ``--seed`` and r)."""
-        weights = params if draw == 0 else nudged_params(params, np.random.default_rng([args.seed, draw]))
+        weights = params if draw == 0 else nudged_params(params, np.random.default_rng([args.seed, draw]), draw_steps)
         own = step if draw == 0 else controller_step(cfg, weights, args.controller)
         made = (lambda fmt: artifacts[fmt]) if draw == 0 else (lambda fmt: runtime_artifact(fmt, own, inputs[0]))
         control = controller_step(cfg, nudged_params(weights), args.controller) if args.rounding_control else None
@@ -514,7 +560,8 @@ def run(args) -> dict:
                    for fmt in FORMAT_RUNTIMES if fmt in artifacts},
                 **({} if control is None else {CONTROL: lambda: load_runtime("jax", control.fn)})}
 
-    loop = closed_loop_parity(step, programs, env, args, out, program) if args.closed_loop_episodes else None
+    loop = (closed_loop_parity(step, programs, env, args, out, program, draw_steps) if args.closed_loop_episodes
+            else None)
     result = {
         "controller": args.controller,
         **({"planner": args.planner, "planner_settings": dataclasses.asdict(cfg.planner)}
