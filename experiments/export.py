@@ -595,10 +595,14 @@ def run(args) -> dict:
         for fmt, v in values["formats"].items():
             print(f"  {fmt:<14} max |dV| {v['max_abs_difference']:.1e} (relative {v['max_relative_difference']:.1e}), "
                   f"elite set differs on {v['elite_set_differs']}/{values['observations']}")
+        scale = values["rounding_scale"]
+        print("  JAX, weights nudged s float32 steps: " + ", ".join(
+            f"s={s} {d:.1e}" for s, d in zip(scale["steps"], scale["max_relative_difference"])))
     if loop is not None:
         j = loop["jax"]
         print(f"closed loop, {loop['episodes']} fresh verdict episodes: JAX certified {j['certified']}, settled "
-              f"{j['settled']}, return {j['return_mean']:.1f}")
+              f"{j['settled']}, return {j['return_mean']:.1f}; replayed draws nudge the weights "
+              f"{loop['draw_steps']} float32 step(s)")
         for fmt, r in {**loop["formats"], **({CONTROL: loop["rounding_control"]} if "rounding_control" in loop
                                              else {})}.items():
             print(f"  {fmt:<14} certified {r['certified']}, verdict differs on {r['verdict_differs']}, return "

@@ -124,6 +124,8 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("experiments.export", ["--verdict-draws", "3", "--closed-loop-episodes", "2"], "--verdict-draws 3 can never show"),
     ("experiments.export", ["--verdict-draws", "5"], "--verdict-draws needs --closed-loop-episodes"),
     ("experiments.export", ["--verdict-draws", "0"], "--verdict-draws: must be >= 1"),
+    ("experiments.export", ["--draw-steps", "4"], "--draw-steps needs --closed-loop-episodes"),
+    ("experiments.export", ["--draw-steps", "0"], "--draw-steps: must be >= 1"),
     ("experiments.evaluate", ["--controller", "policy", "--checkpoint", "BADENV"], "its env block must be a dict"),
     ("benchmarks.env_throughput", ["--batch", "0"], "--batch: must be >= 1"),
     ("benchmarks.env_throughput", ["--steps", "-3"], "--steps: must be >= 1"),

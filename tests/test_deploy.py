@@ -119,6 +119,9 @@ def test_cli_exports_a_saved_agent_and_rejects_bad_input(tmp_path, capsys):
     assert values["sequences"] == CFG.planner.num_samples + CFG.planner.num_pi_trajs and values["observations"] == 2
     assert values["formats"]["stablehlo"]["max_abs_difference"] == 0.0
     assert values["formats"]["stablehlo"]["elite_set_differs"] == 0 and values["elite_boundary_gap"]["min"] >= 0
+    scale = values["rounding_scale"]  # JAX's own values under weight nudges: the scale draws are calibrated on
+    assert scale["steps"] == list(export_cli.DRAW_STEPS) and len(scale["max_relative_difference"]) == len(scale["steps"])
+    assert all(d >= 0 for d in scale["max_relative_difference"])  # 0 here: TD-MPC's init zeroes the reward/Q heads
     assert [i["name"] for i in result["inputs"]] == ["obs", "mean", "first", "key"]
     recorded = np.load(out / "recorded.npz")
     assert recorded["input_obs"].shape == (2, *CFG.model.obs_shape) and recorded["jax_action"].shape == (2, 1)
@@ -204,6 +207,39 @@ def test_the_rounding_control_moves_every_nonzero_weight_one_step_up():
     assert np.array_equal(again, draw["w"])
     other = export_cli.nudged_params({"w": w, "scale": params["scale"]}, np.random.default_rng([0, 2]))["w"]
     assert not np.array_equal(other, draw["w"])
+
+
+def test_a_draw_nudges_every_weight_the_steps_asked_and_never_onto_zero():
+    """``nudged_params(..., steps)``: each non-zero weight exactly ``steps`` float32 steps away, in one direction;
+    a weight whose steps towards zero would reach it stops short (a zero marks a pruned unit)."""
+    tiny = np.float32(np.finfo(np.float32).smallest_subnormal)
+    w = np.concatenate([np.linspace(-3.0, 3.0, 500), [0.0, tiny, -tiny, 3 * tiny]]).astype(np.float32)
+    for steps in (1, 4, 16):
+        moved = export_cli.nudged_params({"w": w}, np.random.default_rng([3, steps]), steps)["w"]
+        assert np.all(moved[w == 0] == 0) and np.all(moved[w != 0] != 0) and np.all(np.sign(moved) == np.sign(w))
+        big = np.abs(w) > 1e-30
+        walk = moved[big]
+        for _ in range(steps):  # back the same number of steps towards the original: exactly it
+            walk = np.nextafter(walk, w[big])
+        assert np.array_equal(walk, w[big]) and np.all(moved[big] != w[big])
+        assert 150 < np.sum(moved[big] > w[big]) < 350  # up or down at random
+    assert np.array_equal(export_cli.nudged_params({"w": w}, np.random.default_rng([3, 4]), 4)["w"],
+                          export_cli.nudged_params({"w": w}, np.random.default_rng([3, 4]), 4)["w"])
+
+
+def test_draw_steps_are_the_fewest_that_move_the_values_as_far_as_the_farthest_format():
+    """``calibrated_draw_steps``: a closed-loop draw perturbs the planner as much as the export's own rounding —
+    the fewest nudge whose JAX values move at least as far as the farthest format's; capped at the largest; one
+    step without values (the policy)."""
+    scale = {"steps": [1, 2, 4, 8, 16], "max_relative_difference": [1e-6, 1.3e-6, 1.6e-6, 2.5e-6, 4e-6]}
+    values = {"rounding_scale": scale, "formats": {"onnx": {"max_relative_difference": 1.2e-6},
+                                                   "iree": {"max_relative_difference": 2.1e-6}}}
+    assert export_cli.calibrated_draw_steps(values) == 8
+    values["formats"]["iree"]["max_relative_difference"] = 9e-7
+    assert export_cli.calibrated_draw_steps(values) == 2  # ONNX Runtime is then the farthest
+    values["formats"]["iree"]["max_relative_difference"] = 1e-4
+    assert export_cli.calibrated_draw_steps(values) == 16
+    assert export_cli.calibrated_draw_steps(None) == 1
 
 
 def test_a_closed_loop_verdict_flip_says_which_part_failed_on_each_side():
