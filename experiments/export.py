@@ -26,9 +26,10 @@ Parity that means deployment (``--closed-loop-episodes K``, ``compact_jax.deploy
 step runs as the env's controller on K fresh verdict episodes beside JAX's, and the run passes when each format
 gives the same verdict (certified, settled) as JAX at every start and a mean return within ``--return-tolerance``
 of JAX's. Two correct runtimes round differently and their trajectories part after a few steps, so where the
-first draws differ at a start, both sides replay it (``--verdict-draws``, each draw the weights moved a few float32
-steps at random, as far as the planner's values move under the farthest format's rounding: ``--draw-steps``) and the verdicts there differ only where the two sides' rates over their draws do (Fisher's exact
-test, ``closed_loop_parity``). ``results.json["closed_loop"]`` also says where the
+first draws differ at a start, both sides replay it (``--verdict-draws``, each draw with fresh planner keys and the
+weights moved a few float32 steps at random, as far as the planner's values move under the farthest format's
+rounding: ``--draw-steps``) and the verdicts there differ only where the two sides' rates over their draws do
+(Fisher's exact test, ``closed_loop_parity``). ``results.json["closed_loop"]`` also says where the
 actions first part (> 1e-3) and how far apart they were before, and for each start whose first draws differ
 (``differing_episodes``) which part of the certificate failed on each side, V's largest rise, the step it settles
 at, and how many of each side's draws were certified. For the planner this replaces the per-step bound as the
@@ -57,12 +58,13 @@ from compact_jax.deploy.runtimes import (
     compile_iree,
     export_onnx,
     export_stablehlo,
+    load_controller_model,
     load_runtime,
     missing_runtimes,
+    package_versions,
 )
-from compact_jax.envs.rollout import episode
 from compact_jax.deploy.closed_loop import EpisodeRunner, first_divergence
-from compact_jax.deploy.runtimes import load_controller_model, package_versions
+from compact_jax.envs.rollout import episode
 from compact_jax.io import atomic_savez, atomic_write_bytes, atomic_write_json, atomic_write_text
 from compact_jax.lyapunov.closed_loop import v_features, verdict_starts
 from compact_jax.lyapunov.io import load_criteria, load_lyapunov, lyapunov_path
@@ -71,11 +73,9 @@ from compact_jax.presets import from_preset, preset_names
 from compact_jax.search.cache import TraceCache, cached
 from compact_jax.search.planners import PLANNERS, planner_config
 from compact_jax.tdmpc.checkpoint import agent_env, default_checkpoint_path, load_agent
-from compact_jax.tdmpc.controller import CONTROLLERS, controller_step, key_sequence
+from compact_jax.tdmpc.controller import CONTROLLERS, controller_kind, controller_step, key_sequence, policy_act
 from compact_jax.tdmpc.model import TOLD
 from compact_jax.tdmpc.planner import sequence_values
-from compact_jax.tdmpc.controller import policy_act
-from compact_jax.tdmpc.controller import controller_kind
 from experiments import cli
 
 FORMATS = ("stablehlo", "onnx", "iree")
@@ -268,7 +268,8 @@ def build_parser():
                      "per-step parity check and the latency benchmark use 1)")
     cli.add_positive(p, "--verdict-draws", None,
                      "closed loop: where a format's verdict at a start differs from JAX's, both replay it this many "
-                     "times in all, each draw the weights moved --draw-steps float32 steps at random, and the "
+                     "times in all, each draw with fresh planner keys and the weights moved --draw-steps float32 "
+                     "steps at random (the same on both sides), and the "
                      "verdicts differ there only where the two sides' rates do (Fisher's exact test; default and "
                      "least: 5 at 95 %% confidence; 1: the first draws alone decide)")
     cli.add_positive(p, "--draw-steps", None,
@@ -341,17 +342,23 @@ def closed_loop_parity(step, programs, env, args, out: Path, program: tuple, dra
     planner) and a start whose V sits at a threshold can be certified on one trajectory and not on the other: the
     first draw's verdict at such a start is rounding's, not the controller's. So where a side's first draw differs
     from JAX's at a start, both replay it ``--verdict-draws`` − 1 more times — draw ``r`` each side's own program
-    made from the weights moved ``draw_steps`` float32 steps up or down at random (``nudged_params``, the same
-    directions on both sides), on the same start, push and planner keys — and the start's verdicts differ only where the two
-    sides' certified (or settled) rates over their draws do, by Fisher's exact test at the verdict's confidence
-    (``draws_differ``). ``verdict_differs`` counts those starts, ``first_draw_verdict_differs`` the raw flips. An
+    made from the weights moved ``draw_steps`` float32 steps up or down at random (``nudged_params``), with the
+    planner keys of draw ``r``, on the same start and push (the same nudge and keys on both sides) — and the start's
+    verdicts differ only where the two sides' certified (or settled) rates over their draws do, by Fisher's exact
+    test at the verdict's confidence (``draws_differ``): the draws sample the controller's own variability at that
+    start (MPPI's noise and its rounding), which two runtimes of one controller share. ``verdict_differs`` counts those starts, ``first_draw_verdict_differs`` the raw flips. An
     export that changes the verdict at a start where JAX's is robust is still caught (5 of 5 against 0 of 5: p =
     0.008); a start that is a coin toss on either side (3 of 5 against 2 of 5) is not called a
     difference. The draws must perturb the planner as much as an export's own rounding does, or a start that the
     export's rounding decides looks robust on both sides: a one-step nudge moves the Exp. I planner's Eq. 6 values
     by a relative 0.8–1.3e-6, IREE's rounding by 2.1e-6, ONNX Runtime's by 1.2e-6 (and at one-step draws one start
     was certified on 0 of 5 JAX draws and 5 of 5 IREE draws). So ``draw_steps`` is calibrated on those values
-    (``calibrated_draw_steps``).
+    (``calibrated_draw_steps``). A nudge alone, with the first draw's planner keys, did not sample anything: at
+    that start JAX's two-step draws parted from JAX's first draw at steps 31–37, after the two sides had parted (at
+    9), and each side's draws repeated its own early path (returns 777 five times against IREE's 932 and 940) — hence
+    the fresh keys. Each replayed start's ``replays`` shows whether the draws sample: the step at which each later
+    draw's actions part from its side's first draw's (a draw that parts only after the two sides have parted
+    repeats its side's early choices), and every draw's return.
 
     Each finished episode is stored (``OUT/closed_loop_episodes/``, ``search.cache.TraceCache``) under the digest
     of what determines it: the side, the draw, the ``program`` it was exported from (params, config, controller,
@@ -376,17 +383,19 @@ def closed_loop_parity(step, programs, env, args, out: Path, program: tuple, dra
     shared = (v_variables, dataclasses.asdict(env.config), verdict.to_dict(), length)
 
     def played(name: str, i: int, draw: int = 0) -> dict[str, np.ndarray]:
+        key = jax.random.fold_in(act_keys[i], draw) if draw else act_keys[i]  # a draw's planner keys are fresh
+
         def compute():
             if draw not in makers:
                 makers[draw] = programs(draw)
             if (name, draw) not in loaded:
                 loaded[name, draw] = makers[draw][name]()
             return runner.episode(step, loaded[name, draw], starts[i], verdict.kick_step(task), float(kicks[i]),
-                                  act_keys[i], length)
+                                  key, length)
         threads = 0 if name in ("jax", "stablehlo", CONTROL) else args.threads
         nudge = draw_steps if draw else 0
         return cached(cache, ("closed-loop episode", name, draw, nudge, args.seed, *program, threads, starts[i],
-                              kicks[i], act_keys[i], *shared), compute)
+                              kicks[i], key, *shared), compute)
 
     def judge(eps: list[dict]) -> dict[str, np.ndarray]:
         tr = {k: np.stack([e[k] for e in eps]) for k in eps[0]}
@@ -404,12 +413,15 @@ def closed_loop_parity(step, programs, env, args, out: Path, program: tuple, dra
                if name != "jax"}
     replays = {("jax", i) for f in flipped.values() for i in f} | {(n, i) for n, f in flipped.items() for i in f}
     more = args.verdict_draws - 1
-    draws = {}  # (name, start) -> {"certified", "settled"}: (verdict_draws,) booleans, the first draw first
+    draws = {}  # (name, start) -> {"certified", "settled", "return"}: (verdict_draws,), the first draw first
+    parts = {}  # (name, start) -> the step each later draw's actions part from the first draw's (None: never)
     with tqdm(total=more * len(replays), desc="replayed starts", unit="episode",
               disable=args.no_progress or not more * len(replays)) as bar:
         for name, i in sorted(replays) if more else ():
             extra = judge([played(name, i, r) for r in bar_range(bar, more, 1)])
-            draws[name, i] = {k: np.concatenate([judged[name][k][i:i + 1], extra[k]]) for k in ("certified", "settled")}
+            draws[name, i] = {k: np.concatenate([judged[name][k][i:i + 1], extra[k]])
+                              for k in ("certified", "settled", "return")}
+            parts[name, i] = [first_divergence(a, judged[name]["actions"][i], 1e-3) for a in extra["actions"]]
     if cache.hits:
         print(f"resumed: {cache.hits} finished closed-loop episodes read back from {cache.root}")
     out = {"episodes": len(keys), "seed_stream": CLOSED_LOOP_STREAM, "verdict": verdict.to_dict(),
@@ -426,8 +438,13 @@ def closed_loop_parity(step, programs, env, args, out: Path, program: tuple, dra
         parted = [first_divergence(j["actions"][i], ref_j["actions"][i], 1e-3) for i in range(len(keys))]
         differing = verdict_differences(ref_j, j, criteria.rise_tol, verdict.settle_by(task))
         for d in differing:  # one draw a side: the flip is the verdict; more: the rates must differ
-            d["draws"] = (draws_differ(draws["jax", d["episode"]], draws[name, d["episode"]], verdict.confidence)
-                          if more else None)
+            i = d["episode"]
+            d["draws"] = draws_differ(draws["jax", i], draws[name, i], verdict.confidence) if more else None
+            if more:  # whether the draws sample rounding: each parts from its side's first draw before the sides do
+                d["replays"] = {"sides_part": parted[i],
+                                "part_from_first_draw": {"jax": parts["jax", i], "runtime": parts[name, i]},
+                                "returns": {"jax": draws["jax", i]["return"].tolist(),
+                                            "runtime": draws[name, i]["return"].tolist()}}
         side = {
             "certified": int(j["certified"].sum()), "settled": int(j["settled"].sum()),
             "verdict_differs": sum(d["draws"] is None or d["draws"]["differs"] for d in differing),

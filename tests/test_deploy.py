@@ -178,6 +178,13 @@ def test_an_exported_controller_runs_the_closed_loop_beside_jax(tmp_path, capsys
     (d,) = loop["formats"]["stablehlo"]["differing_episodes"]
     assert d["draws"]["jax"] == d["draws"]["runtime"] and d["draws"]["jax"]["draws"] == 5
     assert d["draws"]["p"] == {"certified": 1.0, "settled": 1.0} and not d["draws"]["differs"]
+    # whether the draws sample rounding: where each later draw's actions part from its side's first draw's, beside
+    # where the sides part (here never), and every draw's return
+    replays = d["replays"]
+    assert replays["sides_part"] is None and len(replays["part_from_first_draw"]["jax"]) == 4
+    assert replays["part_from_first_draw"]["jax"] == replays["part_from_first_draw"]["runtime"]
+    assert replays["returns"]["jax"] == replays["returns"]["runtime"] and len(replays["returns"]["jax"]) == 5
+    assert replays["returns"]["jax"][0] == loop["jax"]["return_mean"]
     assert loop["formats"]["stablehlo"]["first_draw_verdict_differs"] == 1 and loop["formats"]["stablehlo"]["ok"]
     assert loop["rounding_control"]["differing_episodes"][0]["draws"]["jax"] == d["draws"]["jax"]
     assert len(list((forced / export_cli.CLOSED_LOOP_CACHE).glob("*.npz"))) == 3 + 3 * 4  # JAX, StableHLO, control
