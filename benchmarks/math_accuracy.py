@@ -18,12 +18,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.timing import cpu_info, machine_info
-from compact_jax.deploy.runtimes import compile_iree, export_onnx, export_stablehlo, load_runtime, missing_runtimes
+from compact_jax.deploy.runtimes import (FORMAT_RUNTIMES, compile_iree, export_onnx, export_stablehlo, load_runtime,
+                                         missing_runtimes)
 from compact_jax.io import atomic_write_json
 from experiments import cli
 
 FORMATS = ("onnx", "iree")
-RUNTIMES = {"onnx": "onnxruntime", "iree": "iree"}
 # name: (the controller's function, its float64 truth, the input range the planner meets)
 FUNCTIONS = {
     "exp": (jnp.exp, np.exp, (-30.0, 0.0)),  # MPPI's weights: τ·(V − V_max) ≤ 0
@@ -51,7 +51,7 @@ def ulp_errors(got: np.ndarray, truth: np.ndarray) -> dict:
 
 
 def run(args):
-    missing = missing_runtimes([RUNTIMES[f] for f in args.formats])
+    missing = missing_runtimes([FORMAT_RUNTIMES[f] for f in args.formats])
     if missing:
         raise ValueError(f"--formats {' '.join(args.formats)} needs {', '.join(missing)} (pip install -e '.[deploy]')")
     out = cli.out_dir(args)
@@ -65,7 +65,7 @@ def run(args):
         xla = np.asarray(jax.jit(fn)(x))
         rows[name] = {"range": [lo, hi], "xla": ulp_errors(xla, truth)}
         for fmt in args.formats:
-            got = load_runtime(RUNTIMES[fmt], build[fmt]())(x)[0]
+            got = load_runtime(FORMAT_RUNTIMES[fmt], build[fmt]())(x)[0]
             rows[name][fmt] = {**ulp_errors(got, truth), "bitwise_equal_to_xla": bool(np.array_equal(got, xla))}
     result = {"benchmark": "math_accuracy", **machine_info(), **cpu_info(), "points": args.points, "seed": args.seed,
               "functions": rows}

@@ -53,6 +53,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from compact_jax.deploy.runtimes import (
+    FORMAT_RUNTIMES,
     IreeTarget,
     UnsupportedOpError,
     compile_iree,
@@ -158,9 +159,6 @@ def export_all(step, example: list[np.ndarray], out: Path, formats, cross: list[
                                       "flags": CROSS_TARGETS[name].flags(), "export_s": time.perf_counter() - start,
                                       "parity": "not run (compiled only; no such board here)"}
     return report, artifacts
-
-
-FORMAT_RUNTIMES = {"stablehlo": "jax", "onnx": "onnxruntime", "iree": "iree"}
 
 
 def runtime_artifact(fmt: str, step, example: list[np.ndarray], exported=None):

@@ -33,6 +33,7 @@ from compact_jax.tdmpc.checkpoint import default_checkpoint_path, load_agent
 from compact_jax.tdmpc.model import abstract_params, count_params
 
 RUNTIMES = ("jax", "onnxruntime", "iree")
+FORMAT_RUNTIMES = {"stablehlo": "jax", "onnx": "onnxruntime", "iree": "iree"}  # the runtime that runs each format
 ONNX_OPSET = 26  # BitCast (bits → float in jax.random's uniform sampler) exists from opset 26
 
 
