@@ -344,10 +344,10 @@ def closed_loop_parity(step, programs, env, args, out: Path, program: tuple, dra
     planner keys of draw ``r``, on the same start and push (the same nudge and keys on both sides) — and the start's
     verdicts differ only where the two sides' certified (or settled) rates over their draws do, by Fisher's exact
     test at the verdict's confidence (``draws_differ``): the draws sample the controller's own variability at that
-    start (MPPI's noise and its rounding), which two runtimes of one controller share. ``verdict_differs`` counts those starts, ``first_draw_verdict_differs`` the raw flips. An
-    export that changes the verdict at a start where JAX's is robust is still caught (5 of 5 against 0 of 5: p =
-    0.008); a start that is a coin toss on either side (3 of 5 against 2 of 5) is not called a
-    difference. The draws must perturb the planner as much as an export's own rounding does, or a start that the
+    start (MPPI's noise and its rounding), which two runtimes of one controller share. ``verdict_differs`` counts
+    those starts, ``first_draw_verdict_differs`` the raw flips. An export that changes the verdict at a start
+    where JAX's is robust is still caught (5 of 5 against 0 of 5: p = 0.008); a start that is a coin toss on either
+    side (3 of 5 against 2 of 5) is not called a difference. The draws must perturb the planner as much as an export's own rounding does, or a start that the
     export's rounding decides looks robust on both sides: a one-step nudge moves the Exp. I planner's Eq. 6 values
     by a relative 0.8–1.3e-6, IREE's rounding by 2.1e-6, ONNX Runtime's by 1.2e-6 (and at one-step draws one start
     was certified on 0 of 5 JAX draws and 5 of 5 IREE draws). So ``draw_steps`` is calibrated on those values
@@ -411,15 +411,16 @@ def closed_loop_parity(step, programs, env, args, out: Path, program: tuple, dra
                if name != "jax"}
     replays = {("jax", i) for f in flipped.values() for i in f} | {(n, i) for n, f in flipped.items() for i in f}
     more = args.verdict_draws - 1
-    draws = {}  # (name, start) -> {"certified", "settled", "return"}: (verdict_draws,), the first draw first
-    parts = {}  # (name, start) -> the step each later draw's actions part from the first draw's (None: never)
+    # (name, start) -> {"certified", "settled", "return"}: (verdict_draws,), the first draw first; "parts": the step
+    # each later draw's actions part from the first draw's (None: never)
+    draws = {}
     with tqdm(total=more * len(replays), desc="replayed starts", unit="episode",
               disable=args.no_progress or not more * len(replays)) as bar:
         for name, i in sorted(replays) if more else ():
             extra = judge([played(name, i, r) for r in bar_range(bar, more, 1)])
-            draws[name, i] = {k: np.concatenate([judged[name][k][i:i + 1], extra[k]])
-                              for k in ("certified", "settled", "return")}
-            parts[name, i] = [first_divergence(a, judged[name]["actions"][i], 1e-3) for a in extra["actions"]]
+            draws[name, i] = {**{k: np.concatenate([judged[name][k][i:i + 1], extra[k]])
+                                 for k in ("certified", "settled", "return")},
+                              "parts": [first_divergence(a, judged[name]["actions"][i], 1e-3) for a in extra["actions"]]}
     if cache.hits:
         print(f"resumed: {cache.hits} finished closed-loop episodes read back from {cache.root}")
     out = {"episodes": len(keys), "seed_stream": CLOSED_LOOP_STREAM, "verdict": verdict.to_dict(),
@@ -438,9 +439,10 @@ def closed_loop_parity(step, programs, env, args, out: Path, program: tuple, dra
         for d in differing:  # one draw a side: the flip is the verdict; more: the rates must differ
             i = d["episode"]
             d["draws"] = draws_differ(draws["jax", i], draws[name, i], verdict.confidence) if more else None
-            if more:  # whether the draws sample rounding: each parts from its side's first draw before the sides do
+            if more:  # whether the draws sample: each parts from its side's first draw before the sides do
                 d["replays"] = {"sides_part": parted[i],
-                                "part_from_first_draw": {"jax": parts["jax", i], "runtime": parts[name, i]},
+                                "part_from_first_draw": {"jax": draws["jax", i]["parts"],
+                                                         "runtime": draws[name, i]["parts"]},
                                 "returns": {"jax": draws["jax", i]["return"].tolist(),
                                             "runtime": draws[name, i]["return"].tolist()}}
         side = {
