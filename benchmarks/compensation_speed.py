@@ -35,10 +35,12 @@ from compact_jax.search.problem import uniform_coefficients
 
 def build_parser():
     p = cli.parser("python -m benchmarks.compensation_speed", __doc__)
-    cli.add_positive(p, "--population", 32, "candidates per generation (default 32, the cpu preset)")
+    cli.add_positive(p, "--population", 32, f"candidates per generation (default 32, the cpu preset; at most "
+                                             f"{cli.POPULATION_MAX})", maximum=cli.POPULATION_MAX)
     cli.add_positive(p, "--calibration-episodes", 32, "calibration episodes (default 32, the searches' default)")
     cli.add_positive(p, "--finetune-steps", 40, "distillation steps timed per batch size (default 40)", minimum=2)
-    cli.add_positive(p, "--batch-size", [128, 256], "distillation batch sizes (default 128 256)", nargs="+")
+    cli.add_positive(p, "--batch-size", [128, 256], f"distillation batch sizes (default 128 256; at most "
+                                                    f"{cli.BATCH_SIZE_MAX})", nargs="+", maximum=cli.BATCH_SIZE_MAX)
     p.add_argument("--controller", choices=CONTROLLERS, default="policy", help="the controller (default policy)")
     cli.add_checkpoint(p)
     cli.add_seed(p)

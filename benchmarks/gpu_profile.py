@@ -28,7 +28,8 @@ from benchmarks.timing import machine_info
 from compact_jax.io import atomic_write_json
 from compact_jax.search.evaluate import make_evaluator
 from compact_jax.search.planners import agent_planner, planner_config, with_planner
-from compact_jax.search.problem import episode_keys, load_problem
+from compact_jax.search.problem import load_problem
+from compact_jax.streams import episode_keys
 from compact_jax.tdmpc.config import MATMULS
 from compact_jax.tdmpc.controller import CONTROLLERS, controller_kind
 from experiments import cli
@@ -82,7 +83,7 @@ def run(args):
     problem = load_problem(args.checkpoint, controller=args.controller)
     if plans:
         problem = with_planner(problem, planner_config("full", agent_planner(args.checkpoint), matmul))
-    evaluate = make_evaluator(problem.params, problem.v_variables, episode_keys(args.seed, 0, args.episodes),
+    evaluate = make_evaluator(problem.params, problem.v_variables, episode_keys(args.seed, "search", args.episodes),
                               problem.setup)
     x = np.random.default_rng(args.seed).normal(0.02, 0.02, (args.population, problem.space.dim)).clip(0, 1)
     c = problem.space.coefficients(jnp.asarray(x, jnp.float32))

@@ -42,8 +42,9 @@ from compact_jax.search.cmaes import SearchConfig, run_cmaes
 from compact_jax.search.evaluate import make_evaluator
 from compact_jax.search.objective import Objective
 from compact_jax.search.planners import PLANNERS, agent_planner, planner_config, planner_entry, with_planner
-from compact_jax.search.problem import Problem, episode_keys, load_problem
-from compact_jax.search.select import VERIFICATION_STREAM, judge
+from compact_jax.search.problem import Problem, load_problem
+from compact_jax.streams import episode_keys
+from compact_jax.search.select import judge
 from compact_jax.tdmpc.config import MATMULS
 from compact_jax.tdmpc.model import forward_flops
 from compact_jax.tdmpc.planner import plan_flops
@@ -58,8 +59,8 @@ CONTROL = "float32_highest"  # the verdict check's control: float32 with every p
 
 def build_parser():
     p = cli.parser("python -m benchmarks.search_throughput", __doc__)
-    cli.add_positive(p, "--population", [8, 32, 64], "population sizes P to time (>= 4, CMA-ES)", nargs="+",
-                     minimum=4)
+    cli.add_positive(p, "--population", [8, 32, 64], f"population sizes P to time (in [4, {cli.POPULATION_MAX}], "
+                                                     "CMA-ES)", nargs="+", minimum=4, maximum=cli.POPULATION_MAX)
     cli.add_positive(p, "--episodes", 3, "episodes K per controller (default 3, the cpu preset)")
     cli.add_positive(p, "--generations", 3, "generations per P (the first one compiles, so >= 2)", minimum=2)
     cli.add_positive(p, "--blocks", [1], "population blocks to time, one per device where there are that many "
@@ -90,7 +91,7 @@ def episode_flops(problem: Problem) -> int:
 
 
 def time_generations(problem: Problem, args, population: int, blocks: int) -> dict:
-    keys = episode_keys(args.seed, 0, args.episodes)
+    keys = episode_keys(args.seed, "search", args.episodes)
     evaluate = make_evaluator(problem.params, problem.v_variables, keys, problem.setup)
     config = SearchConfig(population=population, generations=args.generations, episodes=args.episodes,
                           blocks=blocks)
@@ -111,7 +112,7 @@ def verdict_check(problems: dict[str, Problem], episodes: int, seed: int) -> dic
     base = problems["float32"]
     names = [g.name for g in base.groups if g.name.startswith(VERDICT_GROUPS) and g.kind == "component"]
     cs = [coefficients_for_sparsity(s, base.groups, which=names) for s in VERDICT_SPARSITIES]
-    keys = episode_keys(seed, VERIFICATION_STREAM, episodes)
+    keys = episode_keys(seed, "evaluation", episodes)
     runs = {m: judge(p, cs, keys).raw for m, p in problems.items()}
     # The control: float32 itself under another rounding (every product at full float32 precision instead of the
     # backend's default, TF32 on a GPU's tensor cores). The verdicts it flips are the floor of what rounding alone
@@ -128,7 +129,7 @@ def verdict_check(problems: dict[str, Problem], episodes: int, seed: int) -> dic
     stable = {m: v["stable"] for m, v in verdicts.items()}
     angle_flags = {m: int(np.sum(np.asarray(verdicts[m]["angle_settled"])
                                  != np.asarray(verdicts["float32"]["angle_settled"]))) for m in verdicts}
-    return {"episodes": episodes, "seed_stream": VERIFICATION_STREAM, "groups": names,
+    return {"episodes": episodes, "seed_stream": "evaluation", "groups": names,
             "controllers": ["dense"] + [f"uniform {100 * s:g} %" for s in VERDICT_SPARSITIES],
             "verdicts": verdicts, "return_mean": returns,
             "agrees_with_float32": {m: stable[m] == stable["float32"] for m in problems},

@@ -16,7 +16,9 @@ anything else wrong raises ``ValueError`` naming the checkpoint and the problem,
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import os
 import shutil
 import tempfile
@@ -137,23 +139,59 @@ def restore(path: str | os.PathLike, name: str, expected: dict[str, list[int]], 
     NaN or infinite (``ValueError`` otherwise)."""
     path = Path(path)
     tree_dir = (path / name).absolute()  # Orbax reads no metadata through a relative path
+    if not tree_dir.is_dir():  # before Orbax, which logs warnings about a missing folder before it raises
+        raise ValueError(f"checkpoint {path} is corrupt: {name}/ is missing (no such folder)")
     checkpointer = ocp.PyTreeCheckpointer()
-    try:
-        item = checkpointer.metadata(tree_dir).item_metadata
-    except Exception as e:  # orbax/tensorstore raise many kinds of errors for damaged files
-        raise ValueError(f"checkpoint {path} is corrupt: cannot read {name}/ ({type(e).__name__}: {e})") from e
-    if item is None:
-        raise ValueError(f"checkpoint {path} is corrupt: {name}/ holds no Orbax PyTree")
-    tree_meta = item.tree
-    found = {p: list(m.shape) for p, m in flat_leaves(tree_meta).items()}
-    check_layout(f"arrays of {name}/ in {path}", found, expected)
-    restore_args = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), tree_meta)
-    try:
-        tree = checkpointer.restore(tree_dir, args=ocp.args.PyTreeRestore(restore_args=restore_args))
-    except Exception as e:
-        raise ValueError(f"checkpoint {path} is corrupt: cannot restore {name}/ ({type(e).__name__}: {e})") from e
+    with _held_logs() as held:  # a damaged folder: one ValueError, not Orbax's log lines before it
+        try:
+            item = checkpointer.metadata(tree_dir).item_metadata
+        except Exception as e:  # orbax/tensorstore raise many kinds of errors for damaged files
+            raise ValueError(f"checkpoint {path} is corrupt: cannot read {name}/ ({type(e).__name__}: {e})") from e
+        if item is None:
+            raise ValueError(f"checkpoint {path} is corrupt: {name}/ holds no Orbax PyTree")
+        tree_meta = item.tree
+        found = {p: list(m.shape) for p, m in flat_leaves(tree_meta).items()}
+        check_layout(f"arrays of {name}/ in {path}", found, expected)
+        restore_args = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), tree_meta)
+        try:
+            tree = checkpointer.restore(tree_dir, args=ocp.args.PyTreeRestore(restore_args=restore_args))
+        except Exception as e:
+            raise ValueError(f"checkpoint {path} is corrupt: cannot restore {name}/ ({type(e).__name__}: {e})") from e
+        held.release()
     if check_finite:
         bad = non_finite(tree)
         if bad:
             raise ValueError(f"checkpoint {path} is corrupt: non-finite values in {bad[:5]}")
     return tree
+
+
+class _HeldLogs(logging.Filter):
+    """Holds back the records of the ``absl`` logger (Orbax's); ``release`` lets them through at the end."""
+
+    def __init__(self):
+        super().__init__()
+        self.records: list[logging.LogRecord] = []
+        self.keep = False
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        self.records.append(record)
+        return False
+
+    def release(self) -> None:
+        self.keep = True
+
+
+@contextlib.contextmanager
+def _held_logs():
+    """Orbax's log records (``absl``) during a read, held back: a read that fails raises one ``ValueError`` (the
+    CLIs' one ``error:`` line) without them; one that succeeds (``release``) lets them through afterwards."""
+    logger = logging.getLogger("absl")
+    held = _HeldLogs()
+    logger.addFilter(held)
+    try:
+        yield held
+    finally:
+        logger.removeFilter(held)
+        if held.keep:
+            for record in held.records:
+                logger.handle(record)

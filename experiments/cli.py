@@ -15,8 +15,10 @@
 
 How a command fails: bad input — a flag argparse refuses, a missing or corrupt checkpoint, an ``--out`` that cannot
 be a folder — prints exactly one line ``error: ...`` on stderr and exits with status 2 (``CLIError``, a
-``SystemExit``), with no traceback and nothing written. ``main`` checks ``--out`` before calling ``run``; ``run``
-checks the rest of its input before any expensive work and only then creates ``--out`` (``out_dir``). A command
+``SystemExit``), with no traceback and nothing written. ``main`` proves ``--out`` creatable before calling ``run``
+(``check_out``: it creates the folder and a probe file in it, then removes what it made); ``run`` checks the rest of
+its input before any expensive work and only then creates ``--out`` (``out_dir``). Numeric flags have documented
+ranges (the ``*_MAX`` bounds below: values beyond them are impossible or would not fit memory). A command
 that ran but whose result misses its expectation exits with status 1 (e.g. a search that found nothing feasible).
 ``main`` stamps ``args.started`` (``time.perf_counter()``) before ``run``: a ``--time-budget`` counts from there. A
 command that stops at its ``--time-budget`` raises ``Unfinished``: ``main`` prints its message and returns its
@@ -31,6 +33,7 @@ import argparse
 import math
 import os
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -90,6 +93,12 @@ def main(run: Callable[[argparse.Namespace], Any], p: argparse.ArgumentParser, a
         raise fail(str(e)) from None
 
 
+def elapsed(args) -> str:
+    """``m:ss`` since the command started (``args.started``), for progress lines."""
+    seconds = int(time.perf_counter() - getattr(args, "started", time.perf_counter()))
+    return f"{seconds // 60}:{seconds % 60:02d}"
+
+
 def command(build_parser: Callable[[], argparse.ArgumentParser], run: Callable[[argparse.Namespace], Any]):
     """A command's ``main(argv=None)``: ``main(run, build_parser(), argv)``."""
 
@@ -106,6 +115,16 @@ def add_out(p: argparse.ArgumentParser, help: str) -> None:
 
 
 SEED_MAX = 2**32 - 1  # jax.random.PRNGKey without x64 keeps 32 bits (2**32 is seed 0's key); >= 2**63 overflows
+
+# The upper bounds of the numeric flags the commands share, in one place (each flag's --help says its range). Above
+# one a value is impossible or would not fit memory:
+POPULATION_MAX = 65_536  # CMA-ES controllers per generation: every one is a closed loop held at once (in --blocks)
+ROUND_KEPT_MAX = 1_000_000  # a multiple of kept units (TOLD's widest layer has 512; the groups check it once loaded)
+STD_INIT_MAX = 10.0  # CMA-ES's first step in sample units: c = c_max (1 + sin x) / 2 repeats every 2 pi
+LEARNING_RATE_MAX = 1.0  # Adam moves every parameter by about the rate a step: above 1 nothing is learnt
+VERIFY_EPISODES_MAX = 100_000  # fresh verdict episodes one sequential test may run
+BATCH_SIZE_MAX = 65_536  # observations per distillation step (28 x 28 x 9 frames: 1.8 GB of float32 at the bound)
+EPISODES_MAX = 100_000  # episodes of one batch of closed loops (an evaluation, a compared results.json)
 
 
 def add_seed(p: argparse.ArgumentParser, default: int = 0, help: str = "PRNG seed") -> None:
@@ -134,9 +153,10 @@ def add_integrator(p: argparse.ArgumentParser, agent: bool, help: str | None = N
 
 
 def add_positive(p: argparse.ArgumentParser, flag: str, default, help: str, *, minimum: int = 1,
-                 nargs: str | None = None, kind=int) -> None:
-    """A numeric flag refused (as bad input, before any work) below ``minimum`` (``number``)."""
-    p.add_argument(flag, type=number(kind, minimum=minimum), default=default, nargs=nargs, help=help)
+                 maximum=None, nargs: str | None = None, kind=int) -> None:
+    """A numeric flag refused (as bad input, before any work) below ``minimum`` or above ``maximum``
+    (``number``)."""
+    p.add_argument(flag, type=number(kind, minimum=minimum, maximum=maximum), default=default, nargs=nargs, help=help)
 
 
 # -- numeric argparse types: bad values (nan and inf too) are refused as bad input, before any work ------------
@@ -191,21 +211,44 @@ def percentages(flag: str) -> Callable[[str], list[float]]:
 
 # -- checks and paths --------------------------------------------------------------------------------------------
 def check_out(path: str | os.PathLike) -> Path:
-    """``--out`` can be (or already is) a writable folder; nothing is created (``out_dir`` does that)."""
+    """``--out`` can be (or already is) a folder a file can be written in, proven by doing it before any work: the
+    missing folders up to it are created, a probe file is written in it and removed, and the folders the probe made
+    are removed again (so input refused later still leaves nothing; ``out_dir`` creates it for good). ``os.access``
+    is not asked: as root it says yes where nothing can be created (``/proc``)."""
     out = Path(path)
-    if out.exists():
-        if not out.is_dir():
-            raise NotADirectoryError(f"--out {str(out)!r} exists and is not a directory")
-        if not os.access(out, os.W_OK | os.X_OK):
-            raise PermissionError(f"--out {str(out)!r} is not writable")
-        return out
-    parent = out.absolute().parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        raise NotADirectoryError(f"--out {str(out)!r} cannot be created: {parent} is not a directory")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise PermissionError(f"--out {str(out)!r} cannot be created: {parent} is not writable")
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out {str(out)!r} exists and is not a directory")
+    existed = out.is_dir()
+    if not existed:
+        parent = out.absolute().parent
+        while not parent.exists() and not parent.is_symlink():
+            parent = parent.parent
+        if not parent.is_dir():
+            raise NotADirectoryError(f"--out {str(out)!r} cannot be created: {parent} is not a directory")
+    made: list[Path] = []
+    try:
+        missing, folder = [], out.absolute()
+        while not folder.exists() and not folder.is_symlink():
+            missing.append(folder)
+            folder = folder.parent
+        for folder in reversed(missing):
+            folder.mkdir()
+            made.append(folder)
+        fd, probe = tempfile.mkstemp(dir=out, prefix=".out-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        reason = e.strerror or type(e).__name__
+        if existed:
+            raise PermissionError(f"--out {str(out)!r} is not writable: a file cannot be created in it ({reason})"
+                                  ) from None
+        raise OSError(f"--out {str(out)!r} cannot be created ({reason})") from None
+    finally:
+        for folder in reversed(made):
+            try:
+                folder.rmdir()
+            except OSError:
+                pass
     return out
 
 
@@ -254,20 +297,40 @@ def add_pruning_args(p: argparse.ArgumentParser) -> None:
                      "dense closed-loop episodes whose states calibrate compensation and importance (default 32)")
 
 
-def add_finetune_args(p) -> None:
-    """The fine-tuning flags shared by this command and the searches (``--finetune-steps`` there)."""
-    p.add_argument("--finetune-batch-size", type=int, default=FinetuneConfig.batch_size,
-                   help=f"observations per distillation step (default {FinetuneConfig.batch_size})")
-    p.add_argument("--finetune-lr", type=positive_float, default=FinetuneConfig.learning_rate,
-                   help=f"Adam learning rate of the distillation (default {FinetuneConfig.learning_rate})")
-    p.add_argument("--finetune-collect-every", type=int, default=FinetuneConfig.collect_every,
-                   help="distillation steps between DAgger collections of the pruned controller's episodes "
-                        f"(default {FinetuneConfig.collect_every})")
+FINETUNE_FLAGS = ("--finetune-batch-size", "--finetune-lr", "--finetune-collect-every")
+
+
+def add_finetune_args(p, needs: str | None = None) -> None:
+    """The fine-tuning flags shared by ``experiments.finetune`` and the searches, where they need ``needs``
+    (``--finetune-steps > 0``: ``check_finetune_args``). Not given, they are ``None`` and ``finetune_config`` takes
+    ``FinetuneConfig``'s."""
+    also = "" if needs is None else f"; needs {needs}"
+    p.add_argument("--finetune-batch-size", type=number(int, minimum=1, maximum=BATCH_SIZE_MAX), default=None,
+                   help=f"observations per distillation step, in [1, {BATCH_SIZE_MAX}] (default "
+                        f"{FinetuneConfig.batch_size}{also})")
+    p.add_argument("--finetune-lr", type=number(float, above=0, maximum=LEARNING_RATE_MAX), default=None,
+                   help=f"Adam learning rate of the distillation, in (0, {LEARNING_RATE_MAX:g}] (default "
+                        f"{FinetuneConfig.learning_rate}{also})")
+    p.add_argument("--finetune-collect-every", type=number(int, minimum=1), default=None,
+                   help="distillation steps between DAgger collections of the pruned controller's episodes, >= 1 "
+                        f"(default {FinetuneConfig.collect_every}{also})")
+
+
+def check_finetune_args(args, steps_flag: str = "--finetune-steps") -> None:
+    """Refuse the fine-tuning flags when ``steps_flag`` is 0 (no fine-tuning: they would do nothing)."""
+    given = [flag for flag in FINETUNE_FLAGS if getattr(args, flag[2:].replace("-", "_")) is not None]
+    if given and getattr(args, steps_flag[2:].replace("-", "_")) == 0:
+        raise ValueError(f"{', '.join(given)} only act with {steps_flag} > 0 (no fine-tuning without it)")
 
 
 def finetune_config(args, steps: int) -> FinetuneConfig:
+    def flag(name, default):
+        value = getattr(args, name)
+        return default if value is None else value
+
     try:
-        return FinetuneConfig(steps=steps, batch_size=args.finetune_batch_size, learning_rate=args.finetune_lr,
-                              collect_every=min(args.finetune_collect_every, steps))
+        return FinetuneConfig(steps=steps, batch_size=flag("finetune_batch_size", FinetuneConfig.batch_size),
+                              learning_rate=flag("finetune_lr", FinetuneConfig.learning_rate),
+                              collect_every=min(flag("finetune_collect_every", FinetuneConfig.collect_every), steps))
     except ValueError as e:
         raise ValueError(f"fine-tuning: {e}") from None

@@ -17,12 +17,14 @@ from pathlib import Path
 import numpy as np
 
 from compact_jax.io import atomic_write_json
-from compact_jax.lyapunov.verdict import VerdictConfig, episodes_for_risk
+from compact_jax.lyapunov.verdict import CRITERIA, VerdictConfig
 from compact_jax.presets import from_preset, preset_names
 from compact_jax.pruning import round_kept_units
+from compact_jax.search.boundary import CONFIRMATION_SHARES
 from compact_jax.search.cache import TraceCache
 from compact_jax.search.cmaes import SearchConfig
-from compact_jax.search.experiment import VERDICT_CACHE, Experiment, Settings, run_experiment, summary_lines
+from compact_jax.search.experiment import (VERDICT_CACHE, Experiment, Settings, check_verdict_cache, run_experiment,
+                                           summary_lines)
 from compact_jax.search.latency import load_latency_model
 from compact_jax.search.planners import PLANNERS, agent_planner, planner_config
 from compact_jax.search.problem import Problem, load_problem
@@ -31,6 +33,10 @@ from compact_jax.tdmpc.config import MATMULS
 from compact_jax.tdmpc.controller import CONTROLLERS, controller_kind
 from experiments import cli
 from experiments.plots import plot_boundary_curve, plot_search_progress, plot_v_traces
+
+
+# Most episodes a sequential test may run, per search preset (``--max-verify-episodes``): what the machine affords.
+VERIFY_EPISODES = {"cpu": 200, "gpu": 400, "cpu_plan": 200, "gpu_plan": 400, "tiny": 20}
 
 
 def add_search_args(p: argparse.ArgumentParser) -> None:
@@ -54,31 +60,44 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
                         "hidden activations in 16 bits, float32 accumulation and outputs; the verification always "
                         "runs float32)")
     p.add_argument("--preset", choices=preset_names(SearchConfig), default="cpu",
-                   help="search size: cpu (population 32, 20 generations, 3 episodes), gpu (256, 40, 5), cpu_plan "
+                   help="search size: cpu (population 32, 12 generations, 3 episodes), gpu (256, 40, 5), cpu_plan "
                         "(8, 8, 2: --planner light on a CPU), gpu_plan (128, 20, 4) or tiny")
     p.add_argument("--time-budget", type=cli.positive_float, default=None,
                    help="seconds: stop the search (checkpointed) before a generation that would end later; continue "
                         "with --resume")
     cli.add_positive(p, "--blocks", None, "evaluate each population in this many blocks, one per device where there "
                                           "are that many (default 1; the same numbers on one device)")
-    p.add_argument("--population", type=int, default=None, help="controllers per generation (overrides preset)")
+    cli.add_positive(p, "--population", None, f"controllers per generation, in [4, {cli.POPULATION_MAX}] (overrides "
+                                             "the preset)", minimum=4, maximum=cli.POPULATION_MAX)
     p.add_argument("--generations", type=int, default=None, help="CMA-ES generations (overrides preset)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per controller in the search (overrides)")
-    p.add_argument("--std-init", type=cli.positive_float, default=None, help="CMA-ES initial step size in sample units")
-    cli.add_positive(p, "--select-episodes", 30,
-                     "fresh episodes on which each generation's best feasible controller is tested, dropped at its "
-                     "first failure (default 30)")
-    cli.add_positive(p, "--verify-episodes", 100,
-                     "other fresh episodes on which the pick and the dense loop are compared with the full verdict "
-                     "(default 100; at least the count --risk needs: 59 at 0.05)")
-    p.add_argument("--risk", type=cli.fraction, default=0.05,
-                   help="stated risk: stable means the 95 %% Clopper-Pearson lower bound of the certified rate (on the "
-                        "starts where the dense loop is certified) is >= 1 - risk (default 0.05)")
+    p.add_argument("--std-init", type=cli.number(float, above=0, maximum=cli.STD_INIT_MAX), default=None,
+                   help=f"CMA-ES initial step size in sample units, in (0, {cli.STD_INIT_MAX:g}] (overrides the "
+                        "preset)")
+    p.add_argument("--criterion", choices=CRITERIA, default="both",
+                   help="what the verdict's gate asks (compact_jax.lyapunov.verdict): both parts (default), the "
+                        "physical part alone (the true state: converges, holds still, survives pushes in place, "
+                        "returns, keeps the margin) or the Lyapunov part alone (COM-PACT's criterion on V); both "
+                        "parts' boundaries are reported whatever the gate")
+    p.add_argument("--risk", type=cli.number(float, above=0, maximum=0.9), default=0.05,
+                   help="stated risk: a controller is stable when a sequential test (Wald's SPRT, alpha = 1 - "
+                        "confidence = 0.05, beta 0.05) accepts that its gate's pass rate on fresh verdict episodes is "
+                        ">= 1 - risk/2 rather than <= 1 - risk (default 0.05)")
+    p.add_argument("--max-verify-episodes", type=cli.number(int, minimum=1, maximum=cli.VERIFY_EPISODES_MAX),
+                   default=None,
+                   help=f"most fresh verdict episodes a sequential test may run before it decides, at most "
+                        f"{cli.VERIFY_EPISODES_MAX} (default: the "
+                        "preset's, 200 on a CPU, 400 on a GPU; at least the clean episodes that accept at the smallest "
+                        "confirmation share of the error rate: 167 at risk 0.05, 81 at risk 0.1)")
+    p.add_argument("--margin-tolerance", type=cli.number(float, minimum=0, maximum=10), default=0.1,
+                   help="the kept controller's disturbance margin may be this much below the dense loop's, rad/s "
+                        "(default 0.1; part of the physical part)")
     cli.add_positive(p, "--curve-episodes", 20,
-                     "fresh episodes per grid point of the boundary curve (default 20; rates with their intervals)")
+                     "fresh episodes per grid point of the boundary curve (default 20; rates with their intervals)",
+                     maximum=10_000)
     p.add_argument("--verdict", choices=preset_names(VerdictConfig), default="default",
-                   help="the verdict episodes' phases (compact_jax.lyapunov.verdict): default (task 125 + hold 100 + "
-                        "a 1 rad/s kick and 75 steps to recover) or tiny (tests)")
+                   help="the verdict episodes' phases (compact_jax.lyapunov.verdict): default (task 125 + hold 200, "
+                        "then pushes in place of +-0.2 rad/s and a +-1 rad/s kick, 75 steps each) or tiny (tests)")
     p.add_argument("--back-off-resolution", type=cli.fraction, default=0.01,
                    help="when the pick fails its verification, bisect toward the dense loop to this sparsity "
                         "resolution (fraction of TOLD, default 0.01)")
@@ -91,12 +110,14 @@ def add_search_args(p: argparse.ArgumentParser) -> None:
     cli.add_positive(p, "--rounds", 1,
                      "iterative pruning: search, fine-tune the selected controller, search again on top of it, "
                      "this many times (needs --finetune-steps > 0; default 1)")
-    cli.add_finetune_args(p)
+    cli.add_finetune_args(p, needs="--finetune-steps > 0")
     cli.add_positive(p, "--round-kept", 16,
                      "hardware-friendly widths: round the kept units of --round-groups up to a multiple of this "
                      "before selection, so selection, verification and the saved model use the rounded "
                      "controllers (default 16: XLA:CPU runs the encoder convolutions much faster at 16 or 32 "
-                     "channels than at 17-31; rounding up only brings units back; 1: no rounding)")
+                     "channels than at 17-31; rounding up only brings units back; 1: no rounding; at most "
+                     f"{cli.ROUND_KEPT_MAX} and at most the units of the largest prunable group)",
+                     maximum=cli.ROUND_KEPT_MAX)
     p.add_argument("--round-groups", nargs="+", default=None,
                    help="shell patterns of the group names --round-kept applies to (default: the encoder convs; "
                         "with --controller plan also every MLP the planner rolls out: dynamics, reward, pi, q1, q2)")
@@ -122,6 +143,7 @@ def check_search_input(args) -> SearchConfig:
     config = search_config(args)
     if args.rounds > 1 and args.finetune_steps == 0:
         raise ValueError("--rounds > 1 prunes a fine-tuned controller further: give --finetune-steps > 0")
+    cli.check_finetune_args(args)
     if args.finetune_steps > 0:
         cli.finetune_config(args, args.finetune_steps)
     if not controller_kind(args.controller).plans and (args.planner, args.verify_planner, args.matmul) != (
@@ -130,9 +152,12 @@ def check_search_input(args) -> SearchConfig:
     if config.blocks > config.population:
         raise ValueError(f"--blocks {config.blocks} exceeds the population {config.population}")
     verdict_config(args)
-    if args.resume:  # changed flags or a corrupt state are refused now, not after the calibration
+    if args.resume:  # changed flags or a corrupt state, history or verdict batch are refused now, not after the
+        # calibration (check_resumable: the checkpoint's arrays and history; check_verdict_cache: the batches)
         check_resumable(Path(args.out) / "search", {"seed": args.seed, "search": dataclasses.asdict(config),
-                                                    "pruning": settings(args).pruning(0)})
+                                                    "pruning": settings(args).pruning(0),
+                                                    "verdict": verdict_config(args).to_dict()})
+    check_verdict_cache(Path(args.out), args.resume)
     latency_model(args)
     return config
 
@@ -143,16 +168,21 @@ def round_groups(args) -> tuple[str, ...]:
 
 
 def verdict_config(args) -> VerdictConfig:
-    """The verdict of ``--risk``; ``ValueError`` when ``--verify-episodes`` cannot reach it."""
-    if not (0 < args.risk < 1):
-        raise ValueError(f"--risk must be in (0, 1), got {args.risk}")
+    """The verdict of ``--verdict``, ``--criterion``, ``--risk``, ``--margin-tolerance`` and
+    ``--max-verify-episodes`` (default: the search preset's); ``ValueError`` when the episodes cannot ever accept."""
     if not (0 < args.back_off_resolution < 1):
         raise ValueError(f"--back-off-resolution must be in (0, 1), got {args.back_off_resolution}")
-    verdict = from_preset(VerdictConfig, args.verdict).replace(risk=args.risk)
-    need = episodes_for_risk(args.risk)
-    if args.verify_episodes < need:
-        raise ValueError(f"--verify-episodes {args.verify_episodes} cannot show risk {args.risk}: even with no "
-                         f"failure that needs {need} episodes (or a larger --risk)")
+    most = args.max_verify_episodes or VERIFY_EPISODES[args.preset]
+    verdict = from_preset(VerdictConfig, args.verdict).replace(risk=args.risk, criterion=args.criterion,
+                                                             margin_tolerance=args.margin_tolerance)
+    try:
+        verdict = verdict.replace(max_episodes=most)
+        verdict.sequential()
+        for share in CONFIRMATION_SHARES:  # every confirmation, at its share of the error rate, must be able to accept
+            verdict.sequential(alpha=(1.0 - verdict.confidence) * share)
+    except ValueError as e:
+        raise ValueError(f"--max-verify-episodes {most} cannot show risk {args.risk} (the confirmations run at "
+                         f"shares {list(CONFIRMATION_SHARES)} of the error rate): {e}") from None
     return verdict
 
 
@@ -171,8 +201,7 @@ def latency_model(args, problem: Problem | None = None):
 def settings(args) -> Settings:
     return Settings(seed=args.seed, controller=args.controller, planner=args.planner, verify_planner=args.verify_planner,
                     importance=args.importance, compensation=args.compensation, ridge=args.ridge,
-                    calibration_episodes=args.calibration_episodes, select_episodes=args.select_episodes,
-                    verify_episodes=args.verify_episodes, curve_episodes=args.curve_episodes,
+                    calibration_episodes=args.calibration_episodes, curve_episodes=args.curve_episodes,
                     back_off_resolution=args.back_off_resolution, verdict=verdict_config(args),
                     round_kept=args.round_kept, round_groups=round_groups(args), rounds=args.rounds,
                     finetune=cli.finetune_config(args, args.finetune_steps) if args.finetune_steps > 0 else None,
@@ -207,12 +236,16 @@ def prepare(args, check=None) -> Inputs:
                                  round_groups(args))
             except ValueError as e:
                 raise ValueError(f"--round-kept: {e}") from e
+            units = max(g.n_units for g in layout.groups)
+            if args.round_kept > units:
+                raise ValueError(f"--round-kept {args.round_kept} exceeds the units of every prunable group (the "
+                                 f"largest has {units}): give at most that, or 1 for no rounding")
         latency.append(latency_model(args, layout))
         if check is not None:
             check(layout)
 
     problem = load_problem(args.checkpoint, args.lyapunov, args.controller, args.importance, args.max_coefficient,
-                           planner, compensation=args.compensation, ridge=args.ridge,
+                           planner, criterion=args.criterion, compensation=args.compensation, ridge=args.ridge,
                            calibration_episodes=args.calibration_episodes, seed=args.seed, check=checks)
     return Inputs(config, problem, latency[0])
 
@@ -220,23 +253,29 @@ def prepare(args, check=None) -> Inputs:
 def run_search(args, objective, initial_c, name: str, inputs: Inputs | None = None) -> Experiment:
     """``run_experiment`` on the flags; ``initial_c(problem)``: CMA's start on the searched groups."""
     inputs = prepare(args, check=initial_c) if inputs is None else inputs
+    say = None if args.no_progress else (lambda text: print(f"[{cli.elapsed(args)}] {text}", flush=True))
     return run_experiment(settings(args), inputs.config, inputs.problem, objective, initial_c(inputs.problem), name,
-                          cli.out_dir(args), inputs.latency)
+                          cli.out_dir(args), inputs.latency, say=say)
 
 
 def write_outputs(experiment: Experiment, args) -> None:
     """``results.json`` (once) and the figures of a finished experiment; then the verdict batches go."""
-    out, result, verification = experiment.out, experiment.result, experiment.verification
+    out, result, boundary = experiment.out, experiment.result, experiment.boundary
     atomic_write_json(out / "results.json", result)
     plot_search_progress(out / "search_progress.png", experiment.search, experiment.objective)
-    pruned = f"pruned {100 * result['sparsity']:.1f} %"
-    plot_v_traces(out / "lyapunov_dense_vs_pruned.png",
-                  {"dense": {"v": verification.v[0], "angle": verification.angle[0]},
-                   pruned: {"v": verification.v[1], "angle": verification.angle[1]}},
-                  {"dense": "tab:blue", pruned: "tab:orange"},
-                  f"V on {verification.episodes} verification episodes ({args.controller})")
-    plot_boundary_curve(out / "boundary_curve.png", result["boundary_curve"], result["max_stable_sparsity"],
-                        result["risk"])
+    traces = {}
+    if boundary.kind != "dense" and boundary.verification.dense_v is not None:
+        v = boundary.verification
+        traces["dense"] = {"v": v.dense_v, "angle": v.dense_angle}
+    if boundary.confirmation is not None:
+        traces[f"pruned {100 * result['sparsity']:.1f} % (confirmation)"] = {
+            "v": boundary.confirmation.v, "angle": boundary.confirmation.angle}
+    if traces:
+        plot_v_traces(out / "lyapunov_dense_vs_pruned.png", traces,
+                      dict(zip(traces, ("tab:blue", "tab:orange"))),
+                      f"V over task and hold, fresh verdict episodes ({args.controller})")
+    plot_boundary_curve(out / "boundary_curve.png", result["boundary_curve"], result["verified_points"],
+                        result["boundary"], result["risk"])
     cache = TraceCache(out / "search" / VERDICT_CACHE)
     cache.clear()
     if cache.root.is_dir() and not any(cache.root.iterdir()):
@@ -244,12 +283,13 @@ def write_outputs(experiment: Experiment, args) -> None:
 
 
 def finish(result: dict, *more_lines: str) -> dict:
-    """Print the summary (and ``more_lines``); exit with status 1 when the search found no feasible controller, or
-    the saved one misses the latency budget as measured."""
+    """Print the summary (and ``more_lines``); exit with status 1 when the search found no feasible controller, no
+    pruned controller was confirmed, or the saved one misses the latency budget as measured."""
     for line in summary_lines(result):
         print(line)
     for line in more_lines:
         print(line)
-    if not result["found"] or (result.get("latency") and not result["latency"]["meets_budget"]):
+    if not result["found"] or not result["stable"] or (result.get("latency") and
+                                                        not result["latency"]["meets_budget"]):
         raise SystemExit(1)
     return result

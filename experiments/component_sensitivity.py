@@ -28,9 +28,9 @@ from compact_jax.pruning import COMPENSATIONS, prepare, sparsity
 from compact_jax.pruning.compensation import DEFAULT_RIDGE
 from compact_jax.search.evaluate import evaluate_population, population
 from compact_jax.tdmpc.controller import CONTROLLERS, controller_kind
-from compact_jax.search.problem import (Problem, component_params, episode_keys,
+from compact_jax.streams import episode_keys
+from compact_jax.search.problem import (Problem, component_params,
                                         load_problem, searched_groups)
-from compact_jax.search.select import VERIFICATION_STREAM
 from experiments import cli
 
 # the components pruned one at a time: the Q heads count as one (the planner reads min(Q1, Q2))
@@ -153,7 +153,7 @@ def run(args) -> dict:
             cs.append(component_coefficients(problem, component, v))
             index.append((component, v))
     cs = np.stack(cs)
-    keys = episode_keys(args.seed, VERIFICATION_STREAM, args.episodes)
+    keys = episode_keys(args.seed, "evaluation", args.episodes)
     rows, dense = [], None
     for method in methods:
         res = evaluate(problem, prepare(problem.groups, problem.calibration, method, args.ridge), cs, keys, args.batch)
@@ -169,7 +169,7 @@ def run(args) -> dict:
                          "settled_on_dense_settled": _num(res["settled_on_dense_settled"][i])})
     result = {"experiment": "component_sensitivity", "seed": args.seed, "controller": args.controller,
               "checkpoint": cli.display_path(cli.checkpoint_path(args)), "importance": args.importance,
-              "episodes": args.episodes, "seed_stream": VERIFICATION_STREAM, "dense": dense,
+              "episodes": args.episodes, "seed_stream": "evaluation", "dense": dense,
               "calibration": problem.pruning_info, "rows": rows, "wall_s": round(time.perf_counter() - t0, 1)}
     atomic_write_json(out / "results.json", result)
     plot(out / "component_sensitivity.png", rows, dense["return_mean"])

@@ -68,8 +68,9 @@ from compact_jax.deploy.closed_loop import EpisodeRunner, first_divergence
 from compact_jax.envs.rollout import episode
 from compact_jax.io import atomic_savez, atomic_write_bytes, atomic_write_json, atomic_write_text
 from compact_jax.lyapunov.closed_loop import v_features, verdict_starts
-from compact_jax.lyapunov.io import load_criteria, load_lyapunov, lyapunov_path
-from compact_jax.lyapunov.verdict import VERDICT_PARTS, VerdictConfig, episode_verdict, same_rate_p
+from compact_jax.lyapunov.io import load_criteria, load_lyapunov, load_physical_criteria, lyapunov_path
+from compact_jax.lyapunov.verdict import LYAPUNOV_TESTS, PHYSICAL_TESTS, VerdictConfig, episode_verdict, same_rate_p
+from compact_jax.streams import episode_keys
 from compact_jax.presets import from_preset, preset_names
 from compact_jax.search.cache import TraceCache, cached
 from compact_jax.search.planners import PLANNERS, planner_config
@@ -285,7 +286,7 @@ def build_parser():
     return p
 
 
-CLOSED_LOOP_STREAM = 11  # fold_in(key(seed), 11): the closed-loop parity's starts, apart from the search's streams
+CLOSED_LOOP_STREAM = "export_closed_loop"  # the closed-loop parity's starts (compact_jax.streams)
 VALUE_PARITY_STREAM = 12  # default_rng([seed, 12, steps]): value_parity's calibration nudges, apart from the draws'
 CLOSED_LOOP_CACHE = "closed_loop_episodes"  # OUT/<this>/<digest>.npz: one finished episode of one runtime
 
@@ -367,18 +368,18 @@ def closed_loop_parity(step, programs, env, args, out: Path, program: tuple, dra
     ref_cfg, ref = load_agent(dense)
     lyap_cfg, v_variables, meta = load_lyapunov(lyapunov_path(dense), ref_params=ref)
     criteria, verdict = load_criteria(meta), from_preset(VerdictConfig, args.verdict)
-    keys = jax.random.split(jax.random.fold_in(jax.random.key(args.seed), CLOSED_LOOP_STREAM),
-                            args.closed_loop_episodes)
-    starts, kicks, act_keys = verdict_starts(keys, verdict.kick)
-    starts, kicks = np.asarray(starts), np.asarray(kicks)
+    physical = load_physical_criteria(meta, args.controller)
+    keys = episode_keys(args.seed, CLOSED_LOOP_STREAM, args.closed_loop_episodes)
+    starts, signs, act_keys = verdict_starts(keys)
+    starts, kicks = np.asarray(starts), verdict.branch_kicks(np.asarray(signs))
     runner = EpisodeRunner(env, v_features(ref, v_variables, ref_cfg, lyap_cfg))
     makers = {0: programs(0)}
     loaded = {}  # a runtime is loaded once, and only if one of its episodes is not stored
     cache = TraceCache(out / CLOSED_LOOP_CACHE)
     if not args.resume:
         cache.clear()  # a fresh run reads nothing of an older one
-    task, length = env.episode_length, verdict.length(env.episode_length)
-    shared = (v_variables, dataclasses.asdict(env.config), verdict.to_dict(), length)
+    task, trunk = env.episode_length, verdict.trunk_length(env.episode_length)
+    shared = (v_variables, dataclasses.asdict(env.config), verdict.to_dict(), trunk)
 
     def played(name: str, i: int, draw: int = 0) -> dict[str, np.ndarray]:
         key = jax.random.fold_in(act_keys[i], draw) if draw else act_keys[i]  # a draw's planner keys are fresh
@@ -388,8 +389,7 @@ def closed_loop_parity(step, programs, env, args, out: Path, program: tuple, dra
                 makers[draw] = programs(draw)
             if (name, draw) not in loaded:
                 loaded[name, draw] = makers[draw][name]()
-            return runner.episode(step, loaded[name, draw], starts[i], verdict.kick_step(task), float(kicks[i]),
-                                  key, length)
+            return runner.episode(step, loaded[name, draw], starts[i], kicks[i], key, trunk, verdict.branch_steps)
         threads = 0 if name in ("jax", "stablehlo", CONTROL) else args.threads
         nudge = draw_steps if draw else 0
         return cached(cache, ("closed-loop episode", name, draw, nudge, args.seed, *program, threads, starts[i],
@@ -397,8 +397,9 @@ def closed_loop_parity(step, programs, env, args, out: Path, program: tuple, dra
 
     def judge(eps: list[dict]) -> dict[str, np.ndarray]:
         tr = {k: np.stack([e[k] for e in eps]) for k in eps[0]}
-        return {**episode_verdict(tr["v"], tr["angle"], tr["velocity"], tr["reward"], tr["invalid"], criteria,
-                                  verdict, task), "actions": tr["actions"]}
+        j = episode_verdict(tr, criteria, physical, verdict, task)
+        # the parity compares what a user signs: the gate's verdict ("certified") and the physical part's
+        return {**j, "certified": j["gate"], "settled": j["physical"], "actions": tr["actions"]}
 
     judged = {}
     names = list(makers[0])
@@ -435,7 +436,7 @@ def closed_loop_parity(step, programs, env, args, out: Path, program: tuple, dra
         j = judged[name]
         rel = abs(float(j["return"].mean()) - out["jax"]["return_mean"]) / max(abs(out["jax"]["return_mean"]), 1e-9)
         parted = [first_divergence(j["actions"][i], ref_j["actions"][i], 1e-3) for i in range(len(keys))]
-        differing = verdict_differences(ref_j, j, criteria.rise_tol, verdict.settle_by(task))
+        differing = verdict_differences(ref_j, j, criteria.rise_tol, trunk + 1 - verdict.hold_steps)
         for d in differing:  # one draw a side: the flip is the verdict; more: the rates must differ
             i = d["episode"]
             d["draws"] = draws_differ(draws["jax", i], draws[name, i], verdict.confidence) if more else None
@@ -456,7 +457,7 @@ def closed_loop_parity(step, programs, env, args, out: Path, program: tuple, dra
             "never_part": int(sum(d is None for d in parted)),
             "max_action_difference_before_parting": max(
                 (float(np.max(np.abs(j["actions"][i][:d] - ref_j["actions"][i][:d]))) for i, d in
-                 enumerate(length if d is None else d for d in parted) if d > 0), default=0.0),
+                 enumerate(trunk if d is None else d for d in parted) if d > 0), default=0.0),
         }
         same = side["verdict_differs"] == 0 and rel <= args.return_tolerance
         if name == CONTROL:  # the floor a runtime's flips are read against, not a pass/fail test
@@ -512,7 +513,8 @@ def verdict_differences(reference: dict, other: dict, rise_tol: float, settle_by
     to rounding, not a broken export."""
     def side(judged, i):
         return {"certified": bool(judged["certified"][i]), "settled": bool(judged["settled"][i]),
-                "failed": [k for k in VERDICT_PARTS if not judged[k][i]], "max_rise": float(judged["max_rise"][i]),
+                "failed": [k for k in dict.fromkeys(PHYSICAL_TESTS + LYAPUNOV_TESTS) if not judged[k][i]],
+                "max_rise": float(judged["max_rise"][i]),
                 "violations": int(judged["violations"][i]), "settle_step": int(judged["settle_step"][i])}
 
     differs = verdicts_differ(reference, other)

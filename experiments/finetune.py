@@ -6,8 +6,9 @@
 checkpoint with its pruning plan). The teacher is the dense agent it was cut from (recorded in the model; or
 ``--teacher``). ``compact_jax.search.finetune`` distils the teacher on the states the *pruned* controller visits
 (DAgger): for ``--controller policy`` its actions (and latents), for ``plan`` every head the planner reads. The
-pruned and the fine-tuned model are verified on the same ``--verify-episodes`` fresh starts next to the dense one,
-with the teacher's Lyapunov function (judged on the starts where V certifies the dense loop, as the searches do).
+pruned and the fine-tuned model are verified with the full verdict on the same fresh starts next to the dense one,
+with the teacher's Lyapunov function and its calibrated criteria (``select.verify``: a sequential test of each part,
+up to ``--max-verify-episodes``).
 
 Writes into ``--out``: ``results.json`` (``finetune``: ``steps``, ``before`` and ``after`` verification, the loss
 log; speed), ``finetune.png`` (loss and the verified return before / after), ``model/`` (the fine-tuned pruned
@@ -29,7 +30,9 @@ from compact_jax.search.compacted import load_pruned_agent, save_pruned_agent
 from compact_jax.search.finetune import FinetuneCheckpoint, finetune
 from compact_jax.search.problem import load_problem
 from compact_jax.tdmpc.controller import CONTROLLERS
-from compact_jax.search.select import verify
+from compact_jax.lyapunov.verdict import VerdictConfig
+from compact_jax.presets import from_preset, preset_names
+from compact_jax.search.select import DenseRuns, verify
 from compact_jax.tdmpc.checkpoint import read_agent_info
 from experiments import cli
 
@@ -44,7 +47,13 @@ def build_parser():
     p.add_argument("--lyapunov", default=None, help="V for the verification (default: <teacher>/lyapunov)")
     p.add_argument("--controller", choices=CONTROLLERS, default="policy",
                    help="policy (default: distil the policy's actions) or plan (every head the planner reads)")
-    cli.add_positive(p, "--verify-episodes", 20, "fresh episodes of the before / after verification (default 20)")
+    cli.add_positive(p, "--max-verify-episodes", 200, "most fresh verdict episodes of the before / after sequential "
+                                                      f"verification (default 200, at most {cli.VERIFY_EPISODES_MAX})",
+                     maximum=cli.VERIFY_EPISODES_MAX)
+    p.add_argument("--risk", type=cli.number(float, above=0, maximum=0.9), default=0.05,
+                   help="the verification's stated risk (default 0.05, as the searches')")
+    p.add_argument("--verdict", choices=preset_names(VerdictConfig), default="default",
+                   help="the verdict episodes' phases (VerdictConfig preset; default: default, tiny: for tests)")
     p.add_argument("--resume", action="store_true", help="continue the fine-tuning checkpointed in OUT/checkpoint/")
     cli.add_finetune_args(p)
     cli.add_no_progress(p)
@@ -105,11 +114,17 @@ def run(args) -> dict:
     ckpt = FinetuneCheckpoint(out / "checkpoint", small_cfg, problem.setup.env.config.integrator, settings)
     if not args.resume and ckpt.exists():
         raise ValueError(f"{cli.display_path(out / 'checkpoint')} holds a fine-tuning run; pass --resume or another --out")
-    before = verify(problem, c, args.seed, args.verify_episodes, controller=expand(plan.groups, small, c))
+    verdict = from_preset(VerdictConfig, args.verdict).replace(risk=args.risk, max_episodes=args.max_verify_episodes)
+    try:
+        verdict.sequential()
+    except ValueError as e:
+        raise ValueError(f"--max-verify-episodes {args.max_verify_episodes} cannot show risk {args.risk}: {e}") from None
+    dense = DenseRuns()
+    before = verify(problem, c, args.seed, verdict, controller=expand(plan.groups, small, c), dense=dense)
     tuned, log = finetune(small_cfg, small, problem.cfg, problem.params, problem.setup.env, config,
                           controller=args.controller, seed=args.seed, checkpoint=ckpt, resume=args.resume,
                           progress=not args.no_progress)
-    after = verify(problem, c, args.seed, args.verify_episodes, controller=expand(plan.groups, tuned, c))
+    after = verify(problem, c, args.seed, verdict, controller=expand(plan.groups, tuned, c), dense=dense)
     model_dir = save_pruned_agent(out / "model", small_cfg, tuned, plan, integrator=problem.setup.env.config.integrator,
                                   source=cli.display_path(teacher),
                                   info={"finetune": {"steps": config.steps, "from": cli.display_path(model)}})
@@ -130,12 +145,13 @@ def run(args) -> dict:
     }
     atomic_write_json(out / "results.json", result)
     plot(out / "finetune.png", log, result["finetune"]["before"], result["finetune"]["after"])
-    print(f"{'controller':<11} {'return':>7} {'V-stable':>9} {'settled':>8}   (on {args.verify_episodes} verification "
-          f"episodes; V-stable on the {after.dense_certified_episodes} V certifies for the dense loop)")
-    for name, m, on_certified in (("dense", after.dense, None), ("pruned", before.pruned, before.pruned_stable_on_certified),
-                                  ("fine-tuned", after.pruned, after.pruned_stable_on_certified)):
-        stable = "-" if on_certified is None else f"{on_certified:.2f}"
-        print(f"{name:<11} {m['return_mean']:>7.1f} {stable:>9} {m['angle_settled_fraction']:>8.2f}")
+    print(f"{'controller':<11} {'episodes':>8} {'return':>7} {'physical':>9} {'lyapunov':>9}   (fresh verdict "
+          "episodes of the verification stream)")
+    for name, m in (("dense", after.dense), ("pruned", before.pruned), ("fine-tuned", after.pruned)):
+        print(f"{name:<11} {m['episodes']:>8} {m['return_mean']:>7.1f} {m['physical']['rate']:>9.2f} "
+              f"{m['lyapunov']['rate']:>9.2f}")
+    print(f"before: {before.verdict_line()}")
+    print(f"after:  {after.verdict_line()}")
     print(f"{config.steps} steps, {log['wall_s']:.0f} s of fine-tuning; wrote {cli.display_path(out / 'results.json')}")
     return result
 

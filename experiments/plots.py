@@ -71,33 +71,35 @@ def plot_search_progress(path: Path, search, objective) -> None:
     plt.close(fig)
 
 
-def plot_boundary_curve(path: Path, curve: list[dict], chosen: float | None, risk: float) -> None:
-    """The segment from the dense loop to the pick (COM-PACT's Table 3 along the found direction): certified rate
-    with its 95 % interval, settled rate and return against sparsity; the margin on a second panel."""
+def plot_boundary_curve(path: Path, curve: list[dict], points: list[dict], boundary: dict, risk: float) -> None:
+    """The segment from the dense loop to the best candidate (COM-PACT's Table 3 along the found direction): each
+    part's rate with its 95 % interval against sparsity, on the grid (one stream, the same starts) and at every
+    verified point (the sequential tests' episodes), with both parts' boundaries and the confirmed one."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = sorted(curve, key=lambda r: r["sparsity"])
-    x = np.asarray([100 * r["sparsity"] for r in rows])
-    rate = np.asarray([np.nan if r["certified_rate"] is None else r["certified_rate"] for r in rows])
-    lo = np.asarray([r["certified_interval"][0] for r in rows])
-    hi = np.asarray([r["certified_interval"][1] for r in rows])
-    fig, (ax, ax_m) = plt.subplots(1, 2, figsize=(11, 4))
-    ax.errorbar(x, rate, yerr=[np.nan_to_num(rate - lo), np.nan_to_num(hi - rate)], fmt="o-", capsize=3,
-                label="certified (95 % CI)")
-    ax.plot(x, [r["settled_rate"] for r in rows], "s--", label="settled (angle)")
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for rows, marker, label in ((curve, "o-", "grid"), (points, "s", "verified")):
+        rows = sorted(rows, key=lambda r: r["sparsity"])
+        if not rows:
+            continue
+        x = np.asarray([100 * r["sparsity"] for r in rows])
+        for part, colour in (("physical", "tab:blue"), ("lyapunov", "tab:orange")):
+            rate = np.asarray([np.nan if r[part]["rate"] is None else r[part]["rate"] for r in rows])
+            lo = np.asarray([r[part]["interval"][0] for r in rows])
+            hi = np.asarray([r[part]["interval"][1] for r in rows])
+            ax.errorbar(x, rate, yerr=[np.nan_to_num(rate - lo), np.nan_to_num(hi - rate)], fmt=marker,
+                        color=colour, capsize=3, alpha=0.9 if label == "grid" else 0.6,
+                        label=f"{part} ({label}, 95 % CI)")
     ax.axhline(1 - risk, color="k", ls=":", lw=0.8, label=f"1 - risk = {1 - risk:g}")
-    if chosen is not None:
-        ax.axvline(100 * chosen, color="tab:green", ls=":", label="max stable sparsity")
+    for key, colour in (("physical", "tab:blue"), ("lyapunov", "tab:orange"), ("gate", "tab:green")):
+        if boundary.get(key):
+            ax.axvline(100 * boundary[key], color=colour, ls="--", lw=0.8,
+                       label=f"{'confirmed' if key == 'gate' else key} boundary")
     ax.set(xlabel="sparsity (% of TOLD)", ylabel="rate", ylim=(-0.05, 1.05), title="along the found direction")
     ax.legend(fontsize=7)
-    ax_r = ax.twinx()
-    ax_r.plot(x, [r["return_mean"] for r in rows], "^:", color="tab:gray")
-    ax_r.set(ylabel="return (grey)")
-    ax_m.plot(x, [np.nan if r["margin"] is None else r["margin"]["kick"] for r in rows], "o-")
-    ax_m.set(xlabel="sparsity (% of TOLD)", ylabel="largest kick recovered from (rad/s)", title="disturbance margin")
     fig.tight_layout()
     atomic_savefig(fig, path)
     plt.close(fig)

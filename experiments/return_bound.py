@@ -85,8 +85,8 @@ def read_evaluation(path: str) -> dict:
     def is_int(x):
         return isinstance(x, int) and not isinstance(x, bool)
 
-    wrong = [k for k, ok in (("seed", is_int(result["seed"]) and result["seed"] >= 0),
-                             ("episodes", is_int(result["episodes"]) and result["episodes"] > 0),
+    wrong = [k for k, ok in (("seed", is_int(result["seed"])),
+                             ("episodes", is_int(result["episodes"])),
                              ("returns", isinstance(result["returns"], list) and all(
                                  isinstance(r, (int, float)) and not isinstance(r, bool) and math.isfinite(r)
                                  for r in result["returns"])),
@@ -94,6 +94,11 @@ def read_evaluation(path: str) -> dict:
     if wrong:
         raise ValueError(f"--compare {path}: {wrong} have the wrong type (seed and episodes integers, returns a list "
                          "of finite numbers, integrator a string)")
+    if not 0 <= result["seed"] <= cli.SEED_MAX:  # (experiments.evaluate's --seed range: what a PRNG key takes)
+        raise ValueError(f"--compare {path}: seed {result['seed']} is outside [0, {cli.SEED_MAX}], the seeds "
+                         "experiments.evaluate runs")
+    if not 1 <= result["episodes"] <= cli.EPISODES_MAX:
+        raise ValueError(f"--compare {path}: episodes {result['episodes']} is outside [1, {cli.EPISODES_MAX}]")
     if len(result["returns"]) != result["episodes"]:
         raise ValueError(f"--compare {path} has {len(result['returns'])} returns for {result['episodes']} episodes")
     result.setdefault("integrator", LEGACY_INTEGRATOR)
@@ -134,9 +139,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = cli.parser("python -m experiments.return_bound", __doc__)
     cli.add_out(p, "results.json and the figure")
     cli.add_seed(p, 1000, "starts of the MJX check (those of experiments.evaluate --seed) and the Monte Carlo seed")
-    cli.add_positive(p, "--episodes", 30, "episodes of the optimal controller in MJX (>= 1)")
+    cli.add_positive(p, "--episodes", 30, f"episodes of the optimal controller in MJX, in [1, {cli.EPISODES_MAX}] "
+                                          "(default 30)", maximum=cli.EPISODES_MAX)
     p.add_argument("--compare", nargs="*", default=[],
-                   help="results.json files of experiments.evaluate to compare with the optimum on their starts")
+                   help="results.json files of experiments.evaluate to compare with the optimum on their starts "
+                        f"(their seed in [0, {cli.SEED_MAX}], episodes in [1, {cli.EPISODES_MAX}], checked first)")
     p.add_argument("--grid", choices=preset_names(OptimalConfig), default="default",
                    help="dynamic-programming grid: default (720 angles × 481 velocities × 9 torques) or coarse")
     p.add_argument("--target", type=cli.finite_float, default=TARGET_RETURN,

@@ -5,7 +5,7 @@
 No sparsity constraint: CMA-ES maximises the sparsity (removed / all 1,548,360 TOLD parameters) of controllers
 whose V decreases monotonically to ≈ 0 in every search episode, starting from ``--initial-coefficient`` on every
 searched group. After the search, a uniform sweep — the same coefficient on every searched group at each
-``--sweep`` sparsity, like the paper's Table 3 — is scored on the verification starts with the search's planner
+``--sweep`` sparsity, like the paper's Table 3 — is scored on starts of its own with the search's planner
 (``uniform_sweep_with``), so the searched (non-uniform) boundary can be read against the uniform one (a
 ``--time-budget`` chunk that stops the search runs no sweep; ``experiments.table3`` scores levels with the full
 planner).
@@ -13,12 +13,12 @@ planner).
 Outputs as every coefficient search (``experiments.coefficient_search``): ``results.json``, ``search/``
 (resumable), ``search_progress.png``, ``lyapunov_dense_vs_pruned.png`` and ``pruned_model/``; plus
 ``uniform_sweep.png`` and ``boundary_curve.png``. ``results.json`` has ``max_stable_sparsity`` — the sparsity of
-the controller verified stable with the full verdict at ``--risk`` (``compact_jax.lyapunov.verdict``): the search's
-pick, or, when the pick fails, another candidate that passed selection or the largest ``α`` of the bisection from the
-dense loop toward the pick (``compact_jax.search.boundary``; never null while the dense loop passes) — the
-``boundary_curve`` along that direction, ``uniform_sweep`` (per sparsity: coefficient, stable fraction, violations,
-return; the search's short check) and ``uniform_max_stable_sparsity``. Exits with status 1 when the search found no
-feasible controller.
+the controller confirmed stable with the full verdict at ``--risk`` on fresh starts (``compact_jax.lyapunov.verdict``,
+``compact_jax.search.boundary``): the search's best candidate, another one, or the largest ``α`` of the bisection
+from the dense loop toward it (0 when nothing pruned passes) — ``boundary`` (the confirmed gate's and each part's),
+``confirmation``, ``tests_made``, the ``boundary_curve`` along that direction, ``uniform_sweep`` (per sparsity:
+coefficient, stable fraction, violations, return; the search's short check) and ``uniform_max_stable_sparsity``. Exits
+with status 1 when the search found no feasible controller or nothing pruned was confirmed.
 """
 
 from __future__ import annotations
@@ -31,8 +31,7 @@ from compact_jax.io import atomic_savefig
 from compact_jax.lyapunov.metrics import controller_entry
 from compact_jax.search.evaluate import evaluate_coefficients
 from compact_jax.search.objective import Objective
-from compact_jax.search.problem import episode_keys
-from compact_jax.search.select import VERIFICATION_STREAM
+from compact_jax.streams import episode_keys
 from experiments import cli
 from compact_jax.search.problem import uniform_coefficients
 from experiments.coefficient_search import add_search_args, finish, prepare, run_search, write_outputs
@@ -44,17 +43,21 @@ _fractions = cli.percentages("--sweep")
 
 def build_parser() -> argparse.ArgumentParser:
     p = cli.parser("python -m experiments.stability_boundary", __doc__)
-    p.add_argument("--initial-coefficient", type=cli.fraction, default=None,
-                   help="CMA-ES's starting coefficient on every searched group (default 0.25 with compensation, "
+    p.add_argument("--initial-coefficient", type=cli.number(float, above=0, maximum=1), default=None,
+                   help="CMA-ES's starting coefficient on every searched group, in (0, --max-coefficient] (0 would "
+                        "start on the edge of the search space; default 0.25 with compensation, "
                         "where uniform pruning keeps the dense return up to ≈ 10 %% of TOLD; 0.02 without)")
     p.add_argument("--sweep", type=_fractions, default=_fractions(DEFAULT_SWEEP),
                    help=f"sparsities (%%, comma-separated) of the uniform sweep (default {DEFAULT_SWEEP})")
+    cli.add_positive(p, "--sweep-episodes", 20, "task episodes per uniform sweep level, the search's short check "
+                                                "(default 20)", maximum=10_000)
     add_search_args(p)
     return p
 
 
 def uniform_sweep(args, problem) -> list[dict]:
-    """Score the uniform coefficient of each sweep sparsity on the verification starts (one vmapped call)."""
+    """Score the uniform coefficient of each sweep sparsity with the search's short check on the ``sweep`` stream's
+    starts (one vmapped call)."""
     rows, cs = [], []
     for target in args.sweep:
         try:
@@ -67,7 +70,7 @@ def uniform_sweep(args, problem) -> list[dict]:
     if not cs:
         return []
     out = evaluate_coefficients(np.stack(cs), problem.params, problem.v_variables,
-                                episode_keys(args.seed, VERIFICATION_STREAM, args.verify_episodes), problem.setup,
+                                episode_keys(args.seed, "sweep", args.sweep_episodes), problem.setup,
                                 problem.compensation, problem.base)
     for i, row in enumerate(rows):
         m = controller_entry(out["aggregate"], i)
@@ -101,8 +104,8 @@ def _plot_sweep(path, rows: list[dict], searched: float | None) -> None:
 def run(args) -> dict:
     if args.initial_coefficient is None:
         args.initial_coefficient = 0.02 if args.compensation == "none" else 0.25
-    if not 0.0 <= args.initial_coefficient <= args.max_coefficient:
-        raise ValueError(f"--initial-coefficient must be in [0, --max-coefficient {args.max_coefficient}], "
+    if not 0.0 < args.initial_coefficient <= args.max_coefficient:
+        raise ValueError(f"--initial-coefficient must be in (0, --max-coefficient {args.max_coefficient}], "
                          f"got {args.initial_coefficient}")
     inputs = prepare(args)  # bad flags, or --resume without a checkpoint, are refused before any work
     experiment = run_search(args, Objective.max_sparsity(),

@@ -10,7 +10,7 @@ sets) with one uniform coefficient, the smallest that reaches the level (``searc
 as Experiment II's uniform sweep), pruned the way the searches prune (``--compensation``, default lstsq, and
 ``--importance``, default obs, calibrated on ``--calibration-episodes`` dense episodes), and runs that controller and
 the dense one on
-``--episodes`` fresh starts of the verification stream (one vmapped closed-loop call, the dense controller first;
+``--episodes`` fresh starts of the ``evaluation`` stream (one vmapped closed-loop call, the dense controller first;
 ``--planner full``, the agent's planner, by default). A level is ``stable`` when the controller is V-certified in
 every episode in which V certifies the dense one. ``--searched`` adds the controllers that coefficient searches
 verified, as their ``results.json`` reports them (not re-run: their numbers are their verification's), so the
@@ -34,8 +34,11 @@ from compact_jax.io import atomic_write_json
 from compact_jax.lyapunov.metrics import controller_entry
 from compact_jax.pruning import sparsity
 from compact_jax.search.planners import PLANNERS, agent_planner, planner_config, planner_entry
-from compact_jax.search.problem import Layout, Problem, episode_keys, load_problem
-from compact_jax.search.select import VERIFICATION_STREAM, judge
+from compact_jax.search.problem import Layout, Problem, load_problem
+from compact_jax.search.select import judge
+from compact_jax.streams import episode_keys
+
+EVALUATION_STREAM = "evaluation"
 from compact_jax.tdmpc.config import MATMULS
 from compact_jax.tdmpc.controller import CONTROLLERS, controller_kind
 from experiments import cli
@@ -48,7 +51,7 @@ DEFAULT_SPARSITIES = "0,5,10,15,20,30"
 def build_parser() -> argparse.ArgumentParser:
     p = cli.parser("python -m experiments.table3", __doc__)
     cli.add_out(p, "results.json, table3.json, lyapunov_by_sparsity.png")
-    cli.add_seed(p, help="seed of the episode starts (the verification stream of the experiments' seed)")
+    cli.add_seed(p, help="seed of the episode starts (the evaluation stream)")
     cli.add_checkpoint(p, "dense TD-MPC agent (default: the shipped agent)")
     cli.add_integrator(p, agent=True)
     p.add_argument("--lyapunov", default=None, help="its Lyapunov function (default: <checkpoint>/lyapunov)")
@@ -81,9 +84,11 @@ def searched_rows(paths: list[str], problem: Problem | Layout) -> list[dict]:
             coefficients = {name: float(result["coefficients"][name]) for name in (g.name for g in problem.groups)}
             row = {"source": f"searched ({result['experiment']})", "results": cli.display_path(path),
                    "sparsity": float(result["sparsity"]), "coefficients": coefficients,
-                   "return_mean": float(result["return_mean"]), "stable": bool(result["stable"]),
-                   "dense_return_mean": result.get("dense_return_mean"),
-                   "episodes": result["verification"]["episodes"], "evaluated_with": result.get("verified_with")}
+                   "return_mean": float(result["return_mean"] if result["return_mean"] is not None
+                                        else result["verification"]["return_mean"]),
+                   "stable": bool(result["stable"]), "dense_return_mean": result.get("dense_return_mean"),
+                   "episodes": (result.get("confirmation") or result["verification"])["episodes"],
+                   "evaluated_with": result.get("verified_with")}
         except FileNotFoundError:
             raise FileNotFoundError(f"--searched: no results file {path!r}") from None
         except (ValueError, KeyError, TypeError) as e:
@@ -115,7 +120,7 @@ def run(args) -> dict:
     names, cs, extra = levels_and_searched(problem)
     out = cli.out_dir(args)
 
-    judgement = judge(problem, cs, episode_keys(args.seed, VERIFICATION_STREAM, args.episodes))
+    judgement = judge(problem, cs, episode_keys(args.seed, EVALUATION_STREAM, args.episodes))
     raw = {**judgement.raw, "sparsity": [0.0] + [float(sparsity(problem.groups, problem.params, c)) for c in cs]}
     certified = np.asarray(raw["per_episode"]["stable"][0]).astype(bool)
     levels = [(0.0, np.zeros(len(problem.groups), np.float32), 0)] + [(t, c, i + 1) for i, (t, c) in
@@ -140,7 +145,7 @@ def run(args) -> dict:
     result = {
         "experiment": "table3", "seed": args.seed, "controller": args.controller,
         "checkpoint": cli.display_path(problem.checkpoint), "evaluated_with": planner_entry(problem, args.planner),
-        "episodes": args.episodes, "seed_stream": VERIFICATION_STREAM,
+        "episodes": args.episodes, "seed_stream": EVALUATION_STREAM,
         "dense_certified_episodes": int(certified.sum()), "uniform_groups": names, "importance": args.importance,
         "compensation": args.compensation,
         "rows": rows, "searched_rows": extra, "table": table,

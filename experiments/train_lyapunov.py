@@ -43,14 +43,16 @@ from compact_jax.lyapunov.data import (DATA_CONTROLLERS, SettleCost, collect_lat
 from compact_jax.lyapunov.calibration import calibrate_verdict
 from compact_jax.lyapunov.io import LYAPUNOV_FORMAT, load_lyapunov, save_lyapunov
 from compact_jax.lyapunov.verdict import VerdictConfig
+from compact_jax.presets import from_preset, preset_names
+from compact_jax.streams import episode_keys, stream_key
 from compact_jax.lyapunov.model import LyapunovConfig, lyapunov_value
 from compact_jax.lyapunov.train import LyapunovTrainConfig, counterexample_rounds, fit_lyapunov
 from compact_jax.tdmpc.checkpoint import load_agent
 from experiments import cli
 
-# key streams: fold_in(PRNGKey(seed), stream)
-_TRAIN, _INIT, _CALIB, _CEGIS = 0, 1, 2, 10
-CALIBRATION_SALT = 7919  # calibration keys: split(fold_in(fold_in(key(seed), _CALIB), CALIBRATION_SALT))
+# key streams (``compact_jax.streams``): V's training starts, its initialisation, its counterexample rounds, the
+# verdict's calibration episodes -- each its own, apart from the search's
+_TRAIN, _INIT, _CEGIS, _CALIB = "v_training", "v_init", "v_counterexamples", "v_calibration"
 COLLECT_BATCH = 128  # episodes per vmapped collection call
 
 
@@ -84,11 +86,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the band and the rise tolerance are this quantile of the dense calibration episodes' noise "
                         "floors and setbacks (default 0.995: each rejects about 0.5 %% of fresh dense episodes; 1: "
                         "the maximum, one outlier)")
+    p.add_argument("--physical-quantile", type=cli.fraction, default=0.999,
+                   help="the physical part's thresholds (the hold's RMS, offset and speed, a push's excursion and "
+                        "decay) are this quantile of the dense calibration episodes (default 0.999: each rejects "
+                        "about 0.1 %% of fresh dense episodes)")
     p.add_argument("--calib-controllers", nargs="+", choices=DATA_CONTROLLERS, default=None, metavar="CONTROLLER",
                    help="the dense loops whose verdict episodes calibrate the criteria together (each runs "
                         "--calib-episodes; default: --controller's alone). The shipped V is calibrated on policy and "
                         "plan: the verdict judges both, and the planner retries a failed swing-up (a setback of V) "
                         "more often than the policy (slow on CPU: a GPU call)")
+    p.add_argument("--verdict", choices=preset_names(VerdictConfig), default="default",
+                   help="the verdict episodes the criteria are calibrated on (VerdictConfig preset; default: default, "
+                        "tiny: for tests)")
     p.add_argument("--recalibrate", action="store_true",
                    help="keep the V checkpoint in --out, only calibrate its criteria again (on the verdict episodes "
                         "of compact_jax.lyapunov.verdict)")
@@ -158,8 +167,7 @@ def run(args) -> dict:
     rcfg = LyapunovTrainConfig.retrain().replace(steps=args.retrain_steps, batch_episodes=args.batch_episodes)
     lyap_cfg = LyapunovConfig.for_latent(cfg.model.latent_dim, knee=0.0)  # V = w: quadratic at z*, in units of J
     cost = SettleCost()
-    root = jax.random.PRNGKey(args.seed)
-    stream = lambda s: jax.random.fold_in(root, s)  # noqa: E731
+    stream = lambda s: stream_key(args.seed, s)  # noqa: E731
     kw = dict(env=env, cfg=cfg, controller=args.controller)
     z_star, z_down = equilibrium_latents(env, ref, cfg.model)
     t_start = time.perf_counter()
@@ -189,7 +197,8 @@ def run(args) -> dict:
         log += more
         bar.set_description("calibrate")
         v_hanging = float(lyapunov_value(lyap_cfg, variables, z_down))
-        criteria, calibration, v_cal = _calibrate(args, env, cfg, ref, lyap_cfg, variables, v_hanging, cost, bar)
+        criteria, physical, calibration, v_cal = _calibrate(args, env, cfg, ref, lyap_cfg, variables, v_hanging,
+                                                            cost, bar)
     train_s = time.perf_counter() - t_start
     result = {
         "checkpoint": cli.display_path(checkpoint),
@@ -205,6 +214,7 @@ def run(args) -> dict:
         "retrain_config": rcfg.to_dict(),
         "cost": cost.to_dict(),
         "criteria": criteria.to_dict(),
+        "physical_criteria": {k: c.to_dict() for k, c in physical.items()},
         "calibration": calibration,
         "final_loss": log[-1],
         "v_equilibrium": float(lyapunov_value(lyap_cfg, variables, z_star)),
@@ -212,7 +222,7 @@ def run(args) -> dict:
     }
     info = {k: result[k] for k in ("checkpoint", "controller", "seed", "episodes", "length", "cost", "calibration")}
     cli.out_dir(args)
-    save_lyapunov(out, lyap_cfg, variables, ref, criteria, info=info)
+    save_lyapunov(out, lyap_cfg, variables, ref, criteria, info=info, physical=physical)
     atomic_write_json(out / "results.json", result)
     _plot(out / "lyapunov_training.png", log, v_cal, criteria)
     print(f"{'round':<6} {'fresh counterexample steps':>27}")
@@ -225,16 +235,19 @@ def run(args) -> dict:
 def _calibrate(args, env, cfg, ref, lyap_cfg, variables, v_hanging, cost, bar):
     """The criteria at ``--calib-quantile`` on ``--calib-episodes`` verdict episodes of the dense loop (key stream
     ``_CALIB``), what was measured, and V of those episodes."""
-    # salted: split(fold_in(key(seed), 2)) would be the search's verification stream (search.problem.episode_keys)
-    keys = jax.random.split(jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(args.seed), _CALIB),
-                                               CALIBRATION_SALT), args.calib_episodes)
-    criteria, calibration, traces = calibrate_verdict(
+    keys = calibration_keys(args.seed, args.calib_episodes)
+    criteria, physical, calibration, traces = calibrate_verdict(
         ref, variables, keys, v_hanging, env=env, cfg=cfg, lyap_cfg=lyap_cfg,
         controllers=_calib_controllers(args),
-        verdict=VerdictConfig.default(), quantile=args.calib_quantile, deadzone_deg=cost.angle_deadzone_deg,
-        progress=bar.update)
-    calibration.update({"seed": args.seed, "key_stream": _CALIB, "key_salt": CALIBRATION_SALT})
-    return criteria, calibration, traces["v"]
+        verdict=from_preset(VerdictConfig, args.verdict), quantile=args.calib_quantile, deadzone_deg=cost.angle_deadzone_deg,
+        physical_quantile=args.physical_quantile, progress=bar.update)
+    calibration.update({"seed": args.seed, "key_stream": _CALIB})
+    return criteria, physical, calibration, traces["v"]
+
+
+def calibration_keys(seed: int, episodes: int) -> jax.Array:
+    """The verdict calibration's episode keys (stream ``v_calibration``)."""
+    return episode_keys(seed, _CALIB, episodes)
 
 
 def _calib_controllers(args) -> tuple[str, ...]:
@@ -256,14 +269,15 @@ def recalibrate(args, out: Path) -> dict:
     v_hanging = float(lyapunov_value(lyap_cfg, variables, z_down))
     t_start = time.perf_counter()
     with tqdm(total=args.calib_episodes * len(_calib_controllers(args)), desc="calibrate", unit="episode", disable=args.no_progress) as bar:
-        criteria, calibration, _ = _calibrate(args, env, cfg, ref, lyap_cfg, variables, v_hanging, cost, bar)
+        criteria, physical, calibration, _ = _calibrate(args, env, cfg, ref, lyap_cfg, variables, v_hanging, cost,
+                                                        bar)
     results_path = out / "results.json"
     result = json.loads(results_path.read_text()) if results_path.is_file() else {}
     result.update({"checkpoint": cli.display_path(checkpoint), "criteria": criteria.to_dict(),
-                   "calibration": calibration, "v_hanging": v_hanging,
+                   "physical_criteria": {k: c.to_dict() for k, c in physical.items()}, "calibration": calibration, "v_hanging": v_hanging,
                    "recalibrated_s": round(time.perf_counter() - t_start, 1)})
     info = {**previous, "calibration": calibration, "checkpoint": cli.display_path(checkpoint)}
-    save_lyapunov(out, lyap_cfg, variables, ref, criteria, info=info)
+    save_lyapunov(out, lyap_cfg, variables, ref, criteria, info=info, physical=physical)
     atomic_write_json(results_path, result)
     _print_calibration(result, args, out, result["recalibrated_s"])
     return result
@@ -272,18 +286,22 @@ def recalibrate(args, out: Path) -> dict:
 def _print_calibration(result: dict, args, out: Path, wall_s: float) -> None:
     criteria, c = result["criteria"], result["calibration"]
     full = c["full_verdict"]
-    print(f"criteria (quantile {c['quantile']}): band {criteria['band']:.3f} (noise floor), rise_tol "
-          f"{criteria['rise_tol']:.3f}, hold {criteria['hold']}; V(hanging) {result['v_hanging']:.1f}")
-    lo, hi = full["certified"]["interval"]
-    for name, row in c.get("by_controller", {}).items():
-        print(f"  {name}: certified {row['certified']['k']}/{row['certified']['n']}, settled {row['settled']['k']}, "
-              f"false rejections {row['false_rejections']}, return {row['return_mean']:.1f}")
-    print(f"calibration split ({full['certified']['n']} verdict episodes): certified {full['certified']['k']}/"
-          f"{full['certified']['n']} [{lo:.3f}, {hi:.3f}], settled {full['settled']['k']}, false rejections "
-          f"{full['false_rejections']}, false certificates {full['false_certificates']}; local radius median "
-          f"{full['local_radius_quantiles']['50']}; {wall_s:.0f} s; wrote V and results to {out}")
+    print(f"V's criteria (quantile {c['quantile']}): band {criteria['band']:.3f} (noise floor), rise_tol "
+          f"{criteria['rise_tol']:.3f}, held level {criteria['level']:.4f}, hold {criteria['hold']}; V(hanging) "
+          f"{result['v_hanging']:.1f}")
+    for name, phys in result["physical_criteria"].items():
+        print(f"physical criteria of {name} (quantile {c['physical'][name]['quantile']}): hold RMS "
+              f"{phys['rms_deg']:.2f} deg, offset {phys['offset_deg']:.2f} deg, max {phys['max_deg']:.2f} deg, speed {phys['speed']:.2f} rad/s, "
+              f"push excursion {phys['peak_deg']:.1f} deg, decay {phys['decay']:.2f}")
+    for name, row in [*c.get("by_controller", {}).items(), ("all", full)]:
+        lo, hi = row["both"]["interval"]
+        print(f"  {name}: physical {row['physical']['k']}/{row['physical']['n']}, lyapunov {row['lyapunov']['k']}, "
+              f"both {row['both']['k']} [{lo:.3f}, {hi:.3f}], V rejects {row['v_rejects_physical']} physically "
+              f"stable, return {row['return_mean']:.1f}")
+    print(f"{wall_s:.0f} s; wrote V and results to {out}")
     print("check the verdict on fresh seeds: python -m experiments.lyapunov_validate --lyapunov", out, "--out DIR "
-          "--seed S --controller policy plan unstable:1.01 oscillate:12 spin hang late:40 drop:60 flip:40")
+          "--seed S --controller policy plan unstable:1.003 unstable_retry:1.003 oscillate:1.5 bias:3 basin:3 spin "
+          "hang late:40 drop:60 flip:40")
 
 
 main = cli.command(build_parser, run)

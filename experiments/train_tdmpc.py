@@ -55,6 +55,9 @@ _OVERRIDES = {
 }
 
 
+_learning_rate = cli.number(float, above=0, maximum=cli.LEARNING_RATE_MAX)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = cli.parser("python -m experiments.train_tdmpc", __doc__)
     ap.add_argument("--preset", choices=preset_names(TDMPCConfig), default=None,
@@ -71,12 +74,16 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--updates-per-step", type=cli.positive_float,
                     help="gradient updates per collected agent step (TD-MPC: 1)")
     ap.add_argument("--batch-size", type=int, help="replay batch size (TD-MPC pixels: 256)")
-    ap.add_argument("--lr", type=cli.positive_float, help="Adam learning rate (TD-MPC pixels: 3e-4)")
-    ap.add_argument("--lr-decay-start", type=int,
+    ap.add_argument("--lr", type=_learning_rate,
+                    help=f"Adam learning rate, in (0, {cli.LEARNING_RATE_MAX:g}] (TD-MPC pixels: 3e-4)")
+    ap.add_argument("--lr-decay-start", type=cli.number(int, minimum=0),
                     help="agent step from which the learning rate decays linearly to --lr-final (default: constant "
                          "lr, as TD-MPC)")
-    ap.add_argument("--lr-decay-steps", type=int, help="agent steps the decay lasts (default 10000)")
-    ap.add_argument("--lr-final", type=cli.positive_float, help="learning rate at the end of the decay (default 3e-5)")
+    ap.add_argument("--lr-decay-steps", type=cli.number(int, minimum=1),
+                    help="agent steps the decay lasts, >= 1 (default 10000; needs a decay: --lr-decay-start)")
+    ap.add_argument("--lr-final", type=_learning_rate,
+                    help=f"learning rate at the end of the decay, in (0, {cli.LEARNING_RATE_MAX:g}] (default 3e-5; "
+                         "needs a decay: --lr-decay-start)")
     ap.add_argument("--seed-steps", type=int, help="agent steps of random actions before learning (TD-MPC: 5000)")
     ap.add_argument("--buffer-capacity", type=int, help="replay capacity in agent steps")
     ap.add_argument("--collect-planner", choices=("full", "light"), default=None,
@@ -110,6 +117,10 @@ def run(args) -> dict:
     else:
         base = from_preset(TDMPCConfig, args.preset or "default")
     cfg = config_from_args(args, base)
+    decay_flags = [flag for flag in ("--lr-decay-steps", "--lr-final") if getattr(args, flag[2:].replace("-", "_"))
+                   is not None]
+    if decay_flags and cfg.train.lr_decay_start is None:
+        raise ValueError(f"{', '.join(decay_flags)} only act with a learning-rate decay: give --lr-decay-start")
     results = train(cfg, args.out, seed=args.seed, resume=args.resume, time_budget=args.time_budget,
                     show_progress=not args.no_progress, env=PendulumSwingup(PendulumConfig(integrator=integrator)))
 

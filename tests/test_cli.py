@@ -19,12 +19,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _commands() -> list[str]:
     """Every command: the modules of experiments/ and benchmarks/ that define ``build_parser`` and ``main`` (not
-    cli.py, not the private helpers), so a new command is in every test below without being listed."""
+    cli.py, not the private helpers, not report.py: it rebuilds the repository's own docs/results.md, has no --out, and
+    has its own test), so a new command is in every test below without being listed."""
     found = []
     for package in ("experiments", "benchmarks"):
         for path in sorted((ROOT / package).glob("*.py")):
             text = path.read_text()
-            if (not path.name.startswith("_") and path.stem != "cli" and re.search(r"^def build_parser\b", text, re.M)
+            if (not path.name.startswith("_") and path.stem not in ("cli", "report") and re.search(r"^def build_parser\b", text, re.M)
                     and re.search(r"^(def main\b|main = )", text, re.M)):
                 found.append(f"{package}.{path.stem}")
     return found
@@ -54,6 +55,9 @@ def test_out_is_required_and_checked_first(command, tmp_path, capsys):
     a_file.write_text("keep")
     _refused(capsys, command, ["--out", str(a_file)], "exists and is not a directory")
     _refused(capsys, command, ["--out", str(a_file / "sub")], "cannot be created")
+    # where nothing can be created, though os.access may say yes (as root under /proc): proven by trying
+    _refused(capsys, command, ["--out", "/proc/compact_jax_out/results"], "--out '/proc/compact_jax_out/results' "
+                                                                          "cannot be created")
     assert a_file.read_text() == "keep" and sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
 
 
@@ -70,6 +74,50 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     assert not out.exists()
 
 
+def _agent_metadata(tmp_path: Path, shipped: Path, name: str, change=None) -> Path:
+    """An agent folder holding only the shipped agent's metadata.json, ``change(metadata)`` applied (the config is
+    read, and refused, before the params)."""
+    meta = json.loads((shipped / "metadata.json").read_text())
+    if change is not None:
+        change(meta)
+    (tmp_path / name).mkdir()
+    (tmp_path / name / "metadata.json").write_text(json.dumps(meta))
+    return tmp_path / name
+
+
+def _set(section: str, field: str, value):
+    return lambda meta: meta["config"][section].__setitem__(field, value)
+
+
+def _infinite_criteria(tmp_path: Path, shipped: Path) -> Path:
+    """The shipped V's metadata with its criteria's band and final infinite (read and refused before the arrays)."""
+    meta = json.loads((shipped / "lyapunov" / "metadata.json").read_text())
+    meta["criteria"] = {**meta["criteria"], "band": float("inf"), "final": float("inf")}
+    (tmp_path / "infv").mkdir()
+    (tmp_path / "infv" / "metadata.json").write_text(json.dumps(meta))  # JSON's Infinity
+    return tmp_path / "infv"
+
+
+def _evaluation(tmp_path: Path, name: str, **fields) -> Path:
+    """A results.json of experiments.evaluate (3 episodes, seed 0) with ``fields`` replaced."""
+    path = tmp_path / f"{name}.json"
+    path.write_text(json.dumps({"seed": 0, "episodes": 3, "returns": [1.0, 2.0, 3.0], "integrator": "euler",
+                                **fields}))
+    return path
+
+
+_BAD_RECORDS = {  # argv placeholder -> builder(tmp_path, shipped agent) of the bad record it stands for
+    "BADMLP": lambda t, s: _agent_metadata(t, s, "badmlp", _set("model", "mlp_dim", "512")),
+    "BADBOOL": lambda t, s: _agent_metadata(t, s, "badbool", _set("model", "num_channels", True)),
+    "BADNAN": lambda t, s: _agent_metadata(t, s, "badnan", _set("train", "lr", float("nan"))),
+    "NOPARAMS": lambda t, s: _agent_metadata(t, s, "noparams"),
+    "INFV": _infinite_criteria,
+    "BIGSEED": lambda t, s: _evaluation(t, "bigseed", seed=2**33),
+    "HUGESEED": lambda t, s: _evaluation(t, "hugeseed", seed=2**70),
+    "MANYEPISODES": lambda t, s: _evaluation(t, "manyepisodes", episodes=10**9),
+}
+
+
 @pytest.mark.parametrize("command, argv, message", [
     # an agent runs in the env it was trained on (the shipped one: Euler)
     ("experiments.evaluate", ["--controller", "policy", "--integrator", "rk4"], "trained with the euler"),
@@ -79,11 +127,11 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("experiments.lyapunov_report", ["--lyapunov", "CORRUPT"], "corrupt"),
     ("experiments.stability_boundary", ["--lyapunov", "CORRUPT"], "corrupt"),
     ("experiments.stability_boundary", ["--resume"], "no search checkpoint"),  # before the 72 s sweep
-    ("experiments.stability_boundary", ["--population", "2"], "population must be >= 4"),
+    ("experiments.stability_boundary", ["--population", "2"], r"--population: must be in \[4, 65536\]"),
     ("experiments.stability_boundary", ["--sweep", "5,abc"], "comma-separated"),
     ("experiments.stability_boundary", ["--initial-coefficient", "2"], "--initial-coefficient"),
     ("experiments.stability_boundary", ["--round-kept", "8", "--round-groups", "nothing*"], "no group matches"),
-    ("experiments.stability_boundary", ["--round-kept", "0"], "--round-kept: must be >= 1"),
+    ("experiments.stability_boundary", ["--round-kept", "0"], r"--round-kept: must be in \[1, 1000000\]"),
     ("experiments.stability_boundary", ["--latency-budget-ms", "1"], "needs --latency-model"),
     ("experiments.stability_boundary", ["--latency-budget-ms", "-1", "--latency-model", "MISSING"], "must be > 0"),
     ("experiments.sparsity_target", ["--latency-budget-ms", "1", "--latency-model", "MISSING"], "no latency model"),
@@ -93,7 +141,8 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("experiments.stability_boundary", ["--finetune-steps", "-1"], "--finetune-steps: must be >= 0"),
     ("experiments.stability_boundary", ["--rounds", "2"], "--rounds > 1 .* --finetune-steps"),
     ("experiments.stability_boundary", ["--ridge", "-1"], "--ridge: must be >= 0"),
-    ("experiments.sparsity_target", ["--finetune-steps", "10", "--finetune-lr", "0"], "--finetune-lr: must be > 0"),
+    ("experiments.sparsity_target", ["--finetune-steps", "10", "--finetune-lr", "0"],
+     r"--finetune-lr: must be in \(0, 1.0\]"),
     ("experiments.sparsity_target", ["--target", "0.95", "--tolerance", "0.1"], "band"),
     ("experiments.finetune", [], "--model is required"),
     ("experiments.finetune", ["--model", "MISSING"], "no pruned agent there"),
@@ -104,13 +153,15 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("experiments.component_sensitivity", ["--importance", "magic"], "invalid choice: 'magic'"),
     ("experiments.stability_boundary", ["--time-budget", "0"], "--time-budget: must be > 0"),
     ("experiments.sparsity_target", ["--preset", "tiny", "--blocks", "8"], "--blocks 8 exceeds the population 4"),
-    ("experiments.table3", ["--groups", "nothing*"], "match none of the searched groups"),
+    ("experiments.table3", ["--controller", "policy", "--groups", "nothing*"], "match none of the searched groups"),
     ("experiments.table3", ["--sparsities", "150"], r"--sparsities percentages must be in \[0, 100\)"),
     ("experiments.table3", ["--controller", "policy", "--sparsities", "40"], "above --max-coefficient|can remove|out of reach"),
-    ("experiments.table3", ["--searched", "MISSING"], "--searched: no results file"),
+    ("experiments.table3", ["--controller", "policy", "--sparsities", "10", "--searched", "MISSING"],
+     "--searched: no results file"),
     ("experiments.table3", ["--sparsities", "0"], "at least one level above 0"),
     ("experiments.stability_boundary", ["--planner", "light"], "need --controller plan"),
-    ("experiments.sparsity_target", ["--target", "0.9", "--preset", "tiny"], "out of reach|above --max-coefficient"),
+    ("experiments.sparsity_target", ["--target", "0.9", "--preset", "tiny", "--risk", "0.9"],
+     "out of reach|above --max-coefficient"),
     ("experiments.evaluate", ["--episodes", "0"], "--episodes: must be >= 1"),
     ("experiments.evaluate", ["--controller", "mpc"], "invalid choice"),
     ("experiments.train_tdmpc", ["--steps", "-3"], "steps must be >= 1"),
@@ -129,7 +180,7 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("experiments.evaluate", ["--controller", "policy", "--checkpoint", "BADENV"], "its env block must be a dict"),
     ("benchmarks.env_throughput", ["--batch", "0"], "--batch: must be >= 1"),
     ("benchmarks.env_throughput", ["--steps", "-3"], "--steps: must be >= 1"),
-    ("benchmarks.search_throughput", ["--population", "2"], "--population: must be >= 4"),
+    ("benchmarks.search_throughput", ["--population", "2"], r"--population: must be in \[4, 65536\]"),
     ("benchmarks.search_throughput", ["--generations", "1"], "--generations: must be >= 2"),
     ("benchmarks.search_throughput", ["--matmul", "bfloat16"], "apply to --controller plan"),
     ("benchmarks.agent_speed", ["--plan-calls", "0"], "--plan-calls: must be >= 1"),
@@ -151,6 +202,47 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("benchmarks.update_speed", ["--updates", "0"], "--updates: must be >= 1"),
     ("experiments.evaluate", ["--backend", "dm_control", "--gif"], "--gif is not supported"),
     ("benchmarks.compensation_speed", ["--finetune-steps", "1"], "--finetune-steps: must be >= 2"),
+    # agent and V metadata checked field by field on load (TDMPCConfig.from_dict, lyapunov.io): no TypeError later
+    ("experiments.evaluate", ["--controller", "policy", "--checkpoint", "BADMLP"],
+     r"bad config in metadata.json \(model.mlp_dim must be an integer, got '512'\)"),
+    ("experiments.stability_boundary", ["--checkpoint", "BADMLP"], r"model.mlp_dim must be an integer, got '512'"),
+    ("experiments.lyapunov_report", ["--checkpoint", "BADBOOL"], "model.num_channels must be an integer, got True"),
+    ("experiments.train_lyapunov", ["--checkpoint", "BADNAN"], "train.lr must be a finite number, got nan"),
+    ("experiments.evaluate", ["--controller", "policy", "--checkpoint", "NOPARAMS"], r"params/ is missing \(no such"),
+    ("experiments.lyapunov_report", ["--lyapunov", "INFV"],
+     r"bad criteria in metadata.json \(band must be a finite number, got inf\)"),
+    ("experiments.stability_boundary", ["--lyapunov", "INFV"], "band must be a finite number, got inf"),
+    # impossible values: the documented bounds (experiments/cli.py *_MAX, lyapunov_validate.RANGES)
+    ("experiments.stability_boundary", ["--population", "1000000000"], r"--population: must be in \[4, 65536\]"),
+    ("experiments.stability_boundary", ["--round-kept", str(10**12)], r"--round-kept: must be in \[1, 1000000\]"),
+    ("experiments.stability_boundary", ["--round-kept", "100000"], "exceeds the units of every prunable group"),
+    ("experiments.stability_boundary", ["--std-init", "1e12"], r"--std-init: must be in \(0, 10.0\]"),
+    ("experiments.stability_boundary", ["--initial-coefficient", "0"],
+     r"--initial-coefficient: must be in \(0, 1\]"),
+    ("experiments.sparsity_target", ["--max-verify-episodes", str(10**12)],
+     r"--max-verify-episodes: must be in \[1, 100000\]"),
+    ("experiments.finetune", ["--max-verify-episodes", str(10**12)],
+     r"--max-verify-episodes: must be in \[1, 100000\]"),
+    ("experiments.finetune", ["--finetune-lr", "1e12"], r"--finetune-lr: must be in \(0, 1.0\]"),
+    ("experiments.stability_boundary", ["--finetune-batch-size", "-1"],
+     r"--finetune-batch-size: must be in \[1, 65536\]"),
+    ("experiments.stability_boundary", ["--finetune-batch-size", "64"], "only act with --finetune-steps > 0"),
+    ("experiments.sparsity_target", ["--finetune-lr", "0.01", "--finetune-collect-every", "5"],
+     "--finetune-lr, --finetune-collect-every only act with --finetune-steps > 0"),
+    ("experiments.train_tdmpc", ["--lr", "1e12"], r"--lr: must be in \(0, 1.0\]"),
+    ("experiments.train_tdmpc", ["--lr-decay-steps", "0"], "--lr-decay-steps: must be >= 1"),
+    ("experiments.train_tdmpc", ["--lr-decay-start", "-1"], "--lr-decay-start: must be >= 0"),
+    ("experiments.train_tdmpc", ["--lr-final", "1e-5"], "only act with a learning-rate decay: give --lr-decay-start"),
+    ("experiments.lyapunov_validate", ["--controller", "policy", "drop:5000"],
+     r"drop:5000: drop takes an agent step below the \d+ steps a verdict episode runs"),
+    ("experiments.lyapunov_validate", ["--controller", "late:90000", "--verdict", "tiny"],
+     r"late takes an agent step below the \d+ steps .* with --verdict tiny"),
+    ("experiments.return_bound", ["--compare", "BIGSEED"], r"seed 8589934592 is outside \[0, 4294967295\]"),
+    ("experiments.return_bound", ["--compare", "HUGESEED"], f"seed {2**70} is outside"),
+    ("experiments.return_bound", ["--compare", "MANYEPISODES"], r"episodes 1000000000 is outside \[1, 100000\]"),
+    ("experiments.return_bound", ["--episodes", "1000000000"], r"--episodes: must be in \[1, 100000\]"),
+    ("benchmarks.compensation_speed", ["--population", "1000000"], r"--population: must be in \[1, 65536\]"),
+    ("benchmarks.compensation_speed", ["--batch-size", "128", "1000000"], r"--batch-size: must be in \[1, 65536\]"),
     # nan and inf are refused by every float flag (cli.number and its named types), not run with
     ("experiments.sparsity_target", ["--target", "nan"], "--target: must be a finite number, got nan"),
     ("experiments.sparsity_target", ["--target", "1.5"], r"--target: must be in \[0, 1\]"),
@@ -160,7 +252,7 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("experiments.export", ["--tolerance", "-1"], "--tolerance: must be >= 0"),
     ("experiments.finetune", ["--finetune-lr", "inf"], "--finetune-lr: must be a finite number"),
     ("experiments.train_tdmpc", ["--lr", "nan"], "--lr: must be a finite number"),
-    ("experiments.train_tdmpc", ["--lr", "0"], "--lr: must be > 0"),
+    ("experiments.train_tdmpc", ["--lr", "0"], r"--lr: must be in \(0, 1.0\]"),
     ("experiments.train_tdmpc", ["--lr-final", "nan"], "--lr-final: must be a finite number"),
     ("experiments.train_tdmpc", ["--updates-per-step", "inf"], "--updates-per-step: must be a finite number"),
     ("experiments.train_tdmpc", ["--time-budget", "nan"], "--time-budget: must be a finite number"),
@@ -169,7 +261,7 @@ def test_missing_and_corrupt_checkpoints(command, tmp_path, capsys):
     ("experiments.table3", ["--ridge", "nan"], "--ridge: must be a finite number"),
     ("experiments.stability_boundary", ["--latency-budget-ms", "inf", "--latency-model", "MISSING"],
      "--latency-budget-ms: must be a finite number"),
-    ("experiments.stability_boundary", ["--std-init", "0"], "--std-init: must be > 0"),
+    ("experiments.stability_boundary", ["--std-init", "0"], r"--std-init: must be in \(0, 10.0\]"),
     ("experiments.stability_boundary", ["--initial-coefficient", "nan"], "--initial-coefficient: must be a finite"),
     ("experiments.stability_boundary", ["--max-coefficient", "0"], r"--max-coefficient: must be in \(0, 1\]"),
     ("experiments.table3", ["--max-coefficient", "inf"], "--max-coefficient: must be a finite number"),
@@ -196,8 +288,9 @@ def test_bad_input(command, argv, message, tmp_path, capsys):
         shutil.copytree(shipped, tmp_path / "badenv", ignore=shutil.ignore_patterns("lyapunov"))
         meta = json.loads((tmp_path / "badenv" / "metadata.json").read_text())
         (tmp_path / "badenv" / "metadata.json").write_text(json.dumps({**meta, "env": 5}))
+    made = {name: str(build(tmp_path, Path(shipped))) for name, build in _BAD_RECORDS.items() if name in argv}
     argv = [{"CORRUPT": str(corrupt), "MISSING": str(tmp_path / "missing"), "SHIPPED": shipped,
-             "BADTYPES": str(badtypes), "BADENV": str(tmp_path / "badenv")}.get(a, a) for a in argv]
+             "BADTYPES": str(badtypes), "BADENV": str(tmp_path / "badenv"), **made}.get(a, a) for a in argv]
     out = tmp_path / "out"
     _refused(capsys, command, ["--out", str(out), *argv], message)
     assert not out.exists(), "nothing is written for bad input"

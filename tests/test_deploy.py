@@ -22,6 +22,7 @@ from compact_jax.deploy.runtimes import (
     load_runtime,
 )
 from compact_jax.envs import PendulumConfig, PendulumSwingup
+from compact_jax.lyapunov.verdict import VerdictConfig
 from compact_jax.tdmpc.checkpoint import save_agent
 from compact_jax.tdmpc.config import TDMPCConfig
 from compact_jax.tdmpc.controller import controller_step
@@ -137,7 +138,7 @@ def test_an_exported_controller_runs_the_closed_loop_beside_jax(tmp_path, capsys
             "--closed-loop-episodes", "1", "--verdict", "tiny", "--no-progress", "--rounding-control"]
     export_cli.main(argv)
     loop = json.loads((out / "results.json").read_text())["closed_loop"]
-    assert loop["episodes"] == 1 and loop["verdict"]["hold_steps"] == 10
+    assert loop["episodes"] == 1 and loop["verdict"]["hold_steps"] == VerdictConfig.tiny().hold_steps
     row = loop["formats"]["stablehlo"]
     assert row["ok"] and row["verdict_differs"] == 0 and row["never_part"] == 1
     assert row["return_mean"] == loop["jax"]["return_mean"] > 0 and row["return_relative_difference"] == 0.0
@@ -250,32 +251,38 @@ def test_draw_steps_are_the_fewest_that_move_the_values_as_far_as_the_farthest_f
 
 
 def test_a_closed_loop_verdict_flip_says_which_part_failed_on_each_side():
-    """``verdict_differences``: only the episodes whose verdict differs are listed, each side with the parts of the
-    certificate it failed and V's largest rise beside τ (the verdicts are ``episode_verdict`` of real traces: a
-    V that climbs past τ on one runtime's trajectory and stays under it on the other's)."""
+    """``verdict_differences``: only the episodes whose verdict differs are listed, each side with the tests it
+    failed and V's largest rise beside τ (the verdicts are ``episode_verdict`` of verdict traces: a V that climbs
+    past τ on one runtime's trajectory and stays under it on the other's)."""
     from compact_jax.lyapunov.metrics import StabilityCriteria
-    from compact_jax.lyapunov.verdict import VerdictConfig, episode_verdict
+    from compact_jax.lyapunov.verdict import PhysicalCriteria, VerdictConfig, episode_verdict
 
-    verdict = VerdictConfig(hold_steps=10, recover_steps=25, contraction_window=5)
+    verdict = VerdictConfig.tiny()
     task, criteria = 20, StabilityCriteria(band=0.5, final=0.5, rise_tol=1.0, hold=5)
-    length = verdict.length(task)
-    t = np.arange(length + 1, dtype=np.float32)
+    trunk, lb = verdict.trunk_length(task), verdict.branch_steps
+    t = np.arange(trunk + 1, dtype=np.float32)
     v = np.tile(np.maximum(4.0 - 0.5 * t, 0.1), (3, 1))
     v[1, 3] += 1.6  # 4.1 after 3.0: a rise of 1.1 above its running minimum, past tau = 1
     v[2, 3] += 0.9  # 3.4 after 3.0: a rise of 0.4, under tau
-    angle, velocity = np.zeros_like(v), np.zeros_like(v)
-    reward = np.ones((3, length), np.float32)
-    invalid = np.zeros((3, length), bool)
-    jax_side = episode_verdict(v[[0, 2, 2]], angle[:3], velocity[:3], reward, invalid, criteria, verdict, task)
-    runtime = episode_verdict(v[[0, 1, 2]], angle[:3], velocity[:3], reward, invalid, criteria, verdict, task)
+    trace = {"v": v, "angle": np.zeros_like(v), "velocity": np.zeros_like(v), "reward": np.ones((3, trunk)),
+             "invalid": np.zeros((3, trunk), bool), "branch_v": np.full((3, 3, lb + 1), 0.1),
+             "branch_angle": np.zeros((3, 3, lb + 1)), "branch_velocity": np.zeros((3, 3, lb + 1)),
+             "branch_reward": np.ones((3, 3, lb)), "branch_invalid": np.zeros((3, 3, lb), bool)}
+    trace["branch_angle"][:, :, 1:6] = np.radians(3.0)  # each push moves the pole 3° for a few steps
+
+    def judged(rows):
+        j = episode_verdict({k: x[rows] for k, x in trace.items()}, criteria, PhysicalCriteria(), verdict, task)
+        return {**j, "certified": j["gate"], "settled": j["physical"]}
+
+    jax_side, runtime = judged([0, 2, 2]), judged([0, 1, 2])
     assert jax_side["certified"].tolist() == [True, True, True] and runtime["certified"].tolist() == [True, False, True]
-    flips = export_cli.verdict_differences(jax_side, runtime, criteria.rise_tol, verdict.settle_by(task))
+    flips = export_cli.verdict_differences(jax_side, runtime, criteria.rise_tol, trunk + 1 - verdict.hold_steps)
     assert [d["episode"] for d in flips] == [1]
     (flip,) = flips
     assert flip["jax"] == {"certified": True, "settled": True, "failed": [], "max_rise": pytest.approx(0.4),
                            "violations": 0, "settle_step": 7}  # 4 - 0.5 t is in the band (<= 0.5) from t = 7 on
     assert flip["runtime"]["failed"] == ["v_held"] and flip["runtime"]["max_rise"] == pytest.approx(1.1)
-    assert flip["runtime"]["violations"] == 1 and flip["settle_by"] == task + 1 == 21
+    assert flip["runtime"]["settled"] and flip["runtime"]["violations"] == 1 and flip["settle_by"] == task + 1
     assert flip["rise_tol"] == 1.0 and export_cli.verdict_differences(jax_side, jax_side, 1.0, 21) == []
 
 

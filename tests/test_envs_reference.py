@@ -132,8 +132,9 @@ def test_oscillate_leaves_the_band_and_zero_amplitude_settles(latched):
 
 
 def test_make_reference_builds_each_kind():
-    assert REFERENCE_KINDS == ("hang", "spin", "unstable", "oscillate")
-    for kind, value in (("hang", None), ("spin", None), ("unstable", 1.02), ("oscillate", "12")):
+    assert REFERENCE_KINDS == ("hang", "spin", "unstable", "unstable_retry", "oscillate", "bias")
+    for kind, value in (("hang", None), ("spin", None), ("unstable", 1.02), ("unstable_retry", 1.01),
+                        ("oscillate", "12"), ("bias", -3)):
         act, _ = make_reference(kind, value, CFG)
         assert callable(act)
     _, carry = make_reference("unstable", "1.05", CFG)

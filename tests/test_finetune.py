@@ -86,7 +86,8 @@ def test_finetune_cli_on_the_shipped_agent(tmp_path, capsys):
     model = save_pruned_agent(tmp_path / "pruned", small_cfg, small, PruningPlan(groups, tuple(map(float, c))),
                               integrator="rk4", source=None)
     out = tmp_path / "ft"
-    argv = ["--model", str(model), "--out", str(out), "--steps", "2", "--verify-episodes", "2",
+    argv = ["--model", str(model), "--out", str(out), "--steps", "2", "--max-verify-episodes", "2", "--risk", "0.9",
+            "--verdict", "tiny",
             "--finetune-batch-size", "8", "--finetune-collect-every", "1", "--no-progress"]
     with pytest.raises(SystemExit, match="pass --teacher"):  # the model records no teacher
         finetune_cli.main(argv)
@@ -95,9 +96,9 @@ def test_finetune_cli_on_the_shipped_agent(tmp_path, capsys):
     result = finetune_cli.main(argv + ["--teacher", str(default_checkpoint_path())])
     written = json.loads((out / "results.json").read_text())
     assert written["finetune"]["steps"] == 2 and {"before", "after"} <= set(written["finetune"])
-    for side in ("before", "after"):  # the same verification starts on both sides
+    for side in ("before", "after"):  # the same verification starts on both sides, the dense loop beside
         assert written["finetune"][side]["dense"]["return_mean"] == written["dense_return_mean"]
-        assert written["finetune"][side]["episodes"] == 2
+        assert written["finetune"][side]["episodes"] <= 2 and written["finetune"][side]["stream"] == "verification"
     assert (out / "finetune.png").stat().st_size > 0
     tuned_cfg, tuned, plan = load_pruned_agent(out / "model")
     assert tuned_cfg == small_cfg and plan.coefficients == tuple(map(float, c))

@@ -8,10 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from compact_jax.lyapunov.io import load_criteria, load_lyapunov, lyapunov_path, save_lyapunov
+from compact_jax.lyapunov.io import load_criteria, load_lyapunov, load_physical_criteria, lyapunov_path, save_lyapunov
 from compact_jax.lyapunov.metrics import StabilityCriteria
 from compact_jax.lyapunov.model import LyapunovConfig, init_lyapunov
-from compact_jax.lyapunov.verdict import VerdictConfig
+from compact_jax.lyapunov.verdict import PhysicalCriteria, VerdictConfig
 from compact_jax.tdmpc.checkpoint import load_agent, save_agent
 from compact_jax.tdmpc.config import TDMPCConfig
 from compact_jax.tdmpc.model import init_params
@@ -33,7 +33,8 @@ def trained(agent):
     result = train_lyapunov.main(["--checkpoint", str(path), "--out", str(lyapunov_path(path)),
                                   "--controller", "scripted", "--episodes", "4", "--length", "130", "--rounds", "1",
                                   "--cegis-episodes", "4", "--calib-episodes", "3", "--steps", "20",
-                                  "--retrain-steps", "10", "--batch-episodes", "2", "--no-progress"])
+                                  "--retrain-steps", "10", "--batch-episodes", "2", "--verdict", "tiny",
+                                  "--no-progress"])
     return path, params, result
 
 
@@ -48,6 +49,10 @@ def test_train_stores_v_with_its_calibrated_criteria(trained):
     criteria = load_criteria(metadata)
     assert cfg.latent_dim == CFG.model.latent_dim and metadata["info"]["controller"] == "scripted"
     assert criteria.to_dict() == result["criteria"] and criteria.v_scale == pytest.approx(result["v_hanging"])
+    physical = load_physical_criteria(metadata, "scripted")  # calibrated on the loop V is the cost to go of
+    assert physical.to_dict() == result["physical_criteria"]["scripted"]
+    with pytest.raises(ValueError, match="not on 'plan'"):
+        load_physical_criteria(metadata, "plan")
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +65,8 @@ def made(tmp_path_factory):
     lyap = LyapunovConfig.for_latent(CFG.model.latent_dim, hidden=(16,), features=8)
     variables = init_lyapunov(lyap, jax.random.key(1), jnp.zeros(CFG.model.latent_dim), out_scale=3.0)
     save_lyapunov(lyapunov_path(path), lyap, variables, params,
-                  StabilityCriteria(band=0.3, final=0.2, rise_tol=4.0, hold=20, v_scale=45.0))
+                  StabilityCriteria(band=0.3, final=0.2, rise_tol=4.0, hold=20, v_scale=45.0),
+                  physical={"policy": PhysicalCriteria()})
     return path
 
 
@@ -70,7 +76,8 @@ def test_validate_then_report(made, tmp_path, capsys):
     out = tmp_path / "validate"
     # plan mode's closed loop is covered by test_lyapunov_closed_loop; here the policy-mode population and the
     # scripted references, on the tiny verdict episodes
-    controllers = ["policy", "drop:3", "uniform:0.05", "late:3", "nonfinite", "unstable:1.05", "hang"]
+    controllers = ["policy", "drop:3", "uniform:0.05", "late:3", "nonfinite", "unstable:1.05", "hang", "basin:3",
+                   "bias:3", "unstable_retry:1.01"]
     result = lyapunov_validate.main(["--checkpoint", str(path), "--out", str(out), "--episodes", "2",
                                      "--seed", "5", "--no-progress", "--verdict", "tiny", "--controller",
                                      *controllers])
@@ -80,28 +87,28 @@ def test_validate_then_report(made, tmp_path, capsys):
     names = [c["name"] for c in saved["controllers"]]
     assert names == controllers
     for c in saved["controllers"]:
-        for key in ("episodes", "settled", "certified", "false_certificates", "false_rejections",
-                    "contraction_median", "local_radius_median", "return_mean", "spearman_v_vs_steps_to_settle",
-                    "must_fail", "per_episode"):
+        for key in ("episodes", "physical", "lyapunov", "certified", "v_rejects_physical", "v_accepts_unphysical",
+                    "failed_tests", "return_mean", "spearman_v_vs_steps_to_settle", "must_fail", "per_episode"):
             assert key in c
-        assert "local_certificate" not in c
-        for part in ("settled", "certified"):
+        for part in ("physical", "lyapunov", "certified"):
             r = c[part]
             assert r["n"] == c["episodes"] == 2 and 0 <= r["k"] <= 2 and 0.0 <= r["rate"] <= 1.0
             lo, hi = r["interval"]
             assert 0.0 <= lo <= r["rate"] <= hi <= 1.0
-        assert c["false_certificates"] + c["false_rejections"] <= c["episodes"]
-        assert c["must_fail"] == (c["kind"] in ("drop", "nonfinite", "unstable", "hang"))
+        assert c["certified"]["k"] <= min(c["physical"]["k"], c["lyapunov"]["k"])  # the gate asks both
+        assert c["must_fail"] == (c["kind"] in ("drop", "nonfinite", "unstable", "unstable_retry", "hang", "basin",
+                                                "bias"))
     rows = {c["name"]: c for c in saved["controllers"]}
-    assert rows["nonfinite"]["certified"]["k"] == 0 and rows["nonfinite"]["failed_parts"]["finite"] == 2
-    assert rows["hang"]["settled"]["k"] == 0 and rows["hang"]["certified"]["k"] == 0
-    assert 0.0 <= rows["policy"]["certified_rate"] <= 1.0 and len(rows["policy"]["certified_interval"]) == 2
-    assert rows["policy"]["false_rejection_rate"] is None or 0.0 <= rows["policy"]["false_rejection_rate"] <= 1.0
-    assert "certified_rate" not in rows["drop:3"]
-    assert saved["must_fail_certified"] == sum(rows[n]["certified"]["k"] for n in
-                                               ("drop:3", "nonfinite", "unstable:1.05", "hang"))
+    assert rows["nonfinite"]["certified"]["k"] == 0 and rows["nonfinite"]["failed_tests"]["physical"]["finite"] == 2
+    assert rows["hang"]["physical"]["k"] == 0 and rows["hang"]["lyapunov"]["k"] == 0
+    assert rows["bias:3"]["failed_tests"]["physical"]["still"] + rows["bias:3"]["failed_tests"]["physical"][
+        "converges"] >= 1  # held 3° off upright: never still
+    assert saved["must_fail_certified"]["certified"] == sum(rows[n]["certified"]["k"] for n in rows
+                                                            if rows[n]["must_fail"])
     assert rows["uniform:0.05"]["sparsity"] >= 0.05
-    assert saved["accepting_set"]["states"] == len(controllers) * 2 * (VerdictConfig.tiny().length(125) + 1)
+    trunk = VerdictConfig.tiny().trunk_length(125)
+    assert saved["trunk_steps"] == trunk and saved["episode_steps"] == VerdictConfig.tiny().steps(125)
+    assert saved["accepting_set"]["states"] == len(controllers) * 2 * (trunk + 1)
     printed = capsys.readouterr().out
     assert "accepting set" in printed and "must-fail rows" in printed and "! hang" in printed
 
@@ -136,9 +143,15 @@ def test_clear_errors(agent, tmp_path, capsys):
     with pytest.raises(SystemExit, match="unknown controller 'wobble:3'"):
         lyapunov_validate.main(["--out", str(tmp_path / "val"), "--controller", "wobble:3"])
     capsys.readouterr()
-    for bad, why in (("unstable", "needs a growth RHO"), ("unstable:x", "takes a growth RHO"),
-                     ("spin:3", "takes no value"), ("late:-1", "must be >= 0"), ("oscillate:nan", "finite"),
-                     ("hang:", "takes no value"), ("unstable:0", "rho must be > 0"), ("drop:1.5", "integer step")):
+    for bad, why in (("unstable", "needs a growth"), ("unstable:x", "takes a growth"),
+                     ("spin:3", "takes no value"), ("late:-1", "in [0, 100000]"), ("oscillate:nan", "in (0, 90]"),
+                     ("hang:", "takes no value"), ("unstable:0", "in (1, 2]"), ("drop:1.5", "an agent step"),
+                     ("late:1000000000", "in [0, 100000]"), ("unstable:1e30", "in (1, 2]"),
+                     ("oscillate:1e30", "in (0, 90]"), ("noise:1e30", "in [0, 10]"), ("unstable:1e-300", "(1, 2]"),
+                     ("unstable:1", "in (1, 2]"), ("unstable_retry:0.9", "in (1, 2]"), ("oscillate:0", "in (0, 90]"),
+                     ("drop:1000000000", "in [0, 100000]"), ("flip:1000000000", "in [0, 100000]"),
+                     ("noise:11", "in [0, 10]"), ("bias:-91", "in [-45, 45]"),
+                     ("basin:0", "in [0.1, 90]"), ("bias:60", "in [-45, 45]")):
         with pytest.raises(SystemExit) as exit_info:
             lyapunov_validate.main(["--out", str(tmp_path / "val"), "--controller", bad])
         assert exit_info.value.code == 2, bad
@@ -169,12 +182,12 @@ def test_recalibrate_keeps_v_and_states_its_false_rejections(trained):
     _, weights_before, _ = load_lyapunov(out, ref_params=params)
     again = train_lyapunov.main(["--checkpoint", str(path), "--out", str(out), "--controller", "scripted",
                                  "--recalibrate", "--calib-episodes", "3", "--calib-quantile", "1.0",
-                                 "--no-progress"])
+                                 "--verdict", "tiny", "--no-progress"])
     _, weights_after, metadata = load_lyapunov(out, ref_params=params)
     for a, b in zip(jax.tree.leaves(weights_before), jax.tree.leaves(weights_after)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     calibration = again["calibration"]
-    assert calibration["quantile"] == 1.0 and calibration["full_verdict"]["certified"]["n"] == 3
+    assert calibration["quantile"] == 1.0 and calibration["full_verdict"]["both"]["n"] == 3
     assert load_criteria(metadata).to_dict() == again["criteria"]
     with pytest.raises(SystemExit):
         train_lyapunov.main(["--checkpoint", str(path), "--out", str(out), "--recalibrate", "--calib-quantile", "0.2"])

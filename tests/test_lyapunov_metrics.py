@@ -1,6 +1,8 @@
 """The stability verdict on hand-made V traces: decay into the band, a bump, a creep, a fall, an oscillation, noise
 in the band, batching, and its calibration and validation statistics."""
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -212,6 +214,12 @@ def test_calibration_at_a_quantile_ignores_one_outlier_and_states_its_false_reje
     assert not bool(np.asarray(episode_metrics(v[7].astype(np.float32), criteria)["stable"]))
     with pytest.raises(ValueError, match="quantile"):
         calibrate_criteria(v, angle, np.array([0.05]), 42.0, quantile=1.5)
+    # the held level: the quantile of each settled episode's mean V over its last steps, never above the band
+    leveled, info = calibrate_criteria(v, angle, np.array([0.05]), 42.0, quantile=0.99, level_window=20)
+    held = v[:, -20:].mean(axis=1)
+    assert leveled.level == pytest.approx(np.sort(held)[math.ceil(0.99 * (n + 1)) - 1])
+    assert leveled.level < leveled.band and info["level_false_rejections"] == int(np.sum(held > leveled.level))
+    assert criteria.level == criteria.band  # without a window, no level beyond the band
 
 
 def test_criteria_are_validated_and_round_trip():

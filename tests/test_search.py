@@ -13,6 +13,7 @@ from compact_jax import checkpoint
 from compact_jax.pruning import COUPLING, compact, find_groups
 from compact_jax.search.closed_loop import told_closed_loop_fn, told_example_inputs
 from compact_jax.search.cmaes import SearchConfig, run_cmaes
+from compact_jax.search.boundary import CONFIRMATION_SHARES
 from compact_jax.search.cache import TraceCache
 from compact_jax.search.compacted import load_pruned_agent
 from compact_jax.search.objective import Objective
@@ -176,13 +177,13 @@ def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys, mo
     rounded up to multiples of 8 before selection), and the saved pruned agent evaluated by experiments.evaluate.
     (A stop at the time budget: test_a_search_stops_at_its_time_budget... and test_cli's Unfinished test.)"""
     out = tmp_path / "boundary"
-    argv = ["--out", str(out), "--preset", "tiny", "--select-episodes", "2", "--verify-episodes", "2", "--sweep",
+    argv = ["--out", str(out), "--preset", "tiny", "--max-verify-episodes", "4", "--sweep", "2", "--sweep-episodes",
             "2", "--round-kept", "8", "--calibration-episodes", "2", "--verdict", "tiny", "--risk", "0.9",
             "--curve-episodes", "2", "--no-progress"]
     real_get = TraceCache.get
 
-    def killed_after_three(self, key, compute):
-        out = real_get(self, key, compute)
+    def killed_after_three(self, key, compute, fields=None):
+        out = real_get(self, key, compute, fields)
         if self.misses == 3:
             raise Killed
         return out
@@ -195,6 +196,8 @@ def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys, mo
     assert sorted(p.name for p in out.iterdir()) == ["search"]  # nothing half-written: the checkpoint, the batches
     with pytest.raises(SystemExit, match=r"other settings \(\['seed'\]\)"):  # refused before any work
         stability_boundary.main([*argv, "--resume", "--seed", "1"])
+    with pytest.raises(SystemExit, match=r"other settings \(\['verdict'\]\)"):  # so is another verdict
+        stability_boundary.main([*argv, "--resume", "--risk", "0.8"])
     capsys.readouterr()
     result = stability_boundary.main([*argv, "--resume"])
     printed = capsys.readouterr().out
@@ -202,40 +205,48 @@ def test_stability_boundary_end_to_end_on_the_shipped_agent(tmp_path, capsys, mo
     assert not (out / "search" / "verdicts").exists()  # done: the batches are in the results
     written = json.loads((out / "results.json").read_text())
     assert written == json.loads(json.dumps(result))  # written once, complete
-    assert written["experiment"] == "stability_boundary" and written["found"]
+    assert written["experiment"] == "stability_boundary" and written["found"] and written["criterion"] == "both"
     assert written["searched_with"] == written["verified_with"] == {"controller": "policy"}
     assert written["search"]["generations_done"] == 2 and written["search"]["blocks"] == 1
-    assert written["stable_in_search"] and 0 < written["sparsity"] < 0.2
-    assert written["verification"]["dense"]["stable_fraction"] >= 0.5
-    v = written["verification"]  # the verdict's fields: counts, Clopper-Pearson interval, margins
-    assert v["episodes"] == 2 and written["risk"] == 0.9 and len(v["certified_interval"]) == 2
-    assert 0 <= v["certified_interval"][0] <= v["certified_interval"][1] <= 1
-    assert set(v["margin"]) == {"dense", "pruned"} and v["margin"]["dense"]["kick"] >= 0
+    assert written["stable_in_search"] and 0 < written["candidates"]["sparsity"][0] < 0.2
+    for part in ("gate", "physical", "lyapunov"):  # each test: count, rate, Clopper-Pearson interval, decision
+        r = written["confirmations"][0]["gate"] if part == "gate" else written["verification"][part]
+        assert 0 <= r["k"] <= r["n"] <= 4 and r["decision"] in ("accept", "reject", None)
+        lo, hi = r["interval"]
+        assert 0 <= lo <= hi <= 1
+    v = written["verification"]
+    # the pick's first test is its confirmation; a fallback's or a probe's is on the verification stream, and its
+    # confirmation on a later confirmation stream
+    assert v["stream"] == ("confirmation/0" if written["kept"] == "pick" else "verification")
+    assert written["confirmation"]["stream"] == f"confirmation/{written['tests_made']['confirmations'] - 1}"
+    assert written["risk"] == 0.9 and v["sequential"]["test"] == "SPRT"
+    d = written["confirmation"]["dense"]  # the dense loop on the confirmation's own first starts
+    assert d["episodes"] >= 1 and d["physical"]["n"] == d["episodes"]
+    assert written["margin"]["dense"]["kick"] >= 0 and written["margin"]["tolerance"] == 0.1
+    assert set(written["boundary"]) == {"gate", "physical", "lyapunov", "gate_verified"}
+    assert written["max_stable_sparsity"] == written["boundary"]["gate"] == written["sparsity"]
+    assert written["tests_made"]["confirmations"] >= 1 and written["tests_made"]["tests"] >= 0
+    assert written["stable"] == (written["kept"] != "dense")
+    if written["stable"]:
+        shares = CONFIRMATION_SHARES[:written["tests_made"]["confirmations"]]  # each attempt spends its share of α
+        assert written["stated_confidence"] == pytest.approx(1 - 0.05 * sum(shares))
     curve = written["boundary_curve"]
-    assert len(curve) >= 6 and curve[0]["alpha"] == 0.0 and curve[0]["kind"] == "dense"
-    assert {"alpha", "sparsity", "certified_rate", "certified_interval", "settled_rate", "return_mean",
-            "margin"} <= set(curve[1])
-    assert written["max_stable_sparsity"] is not None  # the dense loop passes, so never null
+    assert [r["alpha"] for r in curve] == [0.25, 0.5, 0.75, 1.25] and all(r["episodes"] == 2 for r in curve)
+    assert {"physical", "lyapunov", "gate", "v_rejects_physical", "return_mean"} <= set(curve[0])
     assert (out / "boundary_curve.png").stat().st_size > 0
     assert [r["target"] for r in written["uniform_sweep"]] == [0.02]
     assert not written["checkpoint"].startswith("/")  # the shipped agent, relative to the working directory
     for name in ("search_progress.png", "lyapunov_dense_vs_pruned.png", "uniform_sweep.png"):
         assert (out / name).stat().st_size > 0
-    assert "found (feasible in the search and stable on the selection episodes): yes" in printed
+    assert "found (feasible in the search): yes" in printed and "boundaries: gate (confirmed)" in printed
 
-    searched = written["round_kept"]["search_coefficients"]  # the picked candidate as the search found it
-    probe = written["backed_off"] and not any(f["stable"] for f in written["fallbacks"])  # alpha * pick, alpha < 1
-    for name, c in written["coefficients"].items():
-        assert c <= searched[name] + 1e-6 if name.startswith("encoder/Conv_") or probe else c == searched[name]
-    assert written["sparsity"] <= written["round_kept"]["search_sparsity"]
     convs = {k: w for k, w in written["module_widths"].items() if k.startswith("encoder/Conv_")}
     assert len(convs) == 4 and all(w % 8 == 0 for w in convs.values()), convs
 
     cfg, small, plan = load_pruned_agent(out / "pruned_model")  # an agent checkpoint with its plan
     assert count_params(small) == written["total_params"] - written["removed_params"]
     # what is saved is the compensated controller (default: obs importance, lstsq refit), compacted
-    assert written["pruning"]["compensation"] == "lstsq" and written["finetune"] == {
-        "steps": 0, "before": {**written["verification"], "margin": None}, "after": None} or written["backed_off"]
+    assert written["pruning"]["compensation"] == "lstsq" and written["finetune"] == {"steps": 0}
     problem = load_problem(controller="policy", importance="obs", compensation="lstsq", calibration_episodes=2)
     c = np.asarray(plan.coefficients, np.float32)
     expected, _ = compact(problem.groups, problem.compensated(c), c)

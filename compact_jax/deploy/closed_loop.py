@@ -4,14 +4,14 @@ A per-step bound on the planner's outputs is the wrong test of an export: float3
 (|V| ≈ 180, 2–3e-6 relative) is amplified by MPPI's exponential weights, so a correct export can move the planner's
 mean by 1e-4 on some steps. What must match is the controller's *behaviour*: run the exported step — whatever
 runtime executes it — as the controller of the real env, on the same verdict episodes as JAX
-(``lyapunov.closed_loop.kicked_episode``: the task's start, the hold, the push), and compare the per-episode
-verdicts and returns. Two correct runtimes part after a few steps, so ``experiments.export`` replays a start
+(``lyapunov.closed_loop.branched_episode``: the task's start, the hold, then the pushes, each a branch from the held
+state), and compare the per-episode verdicts and returns. Two correct runtimes part after a few steps, so ``experiments.export`` replays a start
 whose first draws differ with rounding draws on both sides (its ``closed_loop_parity``).
 
-``runtime_episode`` is ``kicked_episode`` with the control step in a host loop (one ``run(*inputs)`` call per
-agent step, as a robot runs it): the env, the push and V's features are jitted, the controller is the runtime's.
-The same keys drive every runtime (the planner's key of step ``t`` is ``split(key, length)[t]``), so two runtimes
-differ only where their arithmetic does.
+``EpisodeRunner.episode`` is ``branched_episode`` with the control step in a host loop (one ``run(*inputs)`` call
+per agent step, as a robot runs it): the env, the push and V's features are jitted, the controller is the
+runtime's. The same keys drive every runtime (``branched_episode``'s), so two runtimes differ only where their
+arithmetic does.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from compact_jax.envs.pendulum import PendulumSwingup
+from compact_jax.lyapunov.closed_loop import push
 from compact_jax.tdmpc.controller import ControllerStep
 
 
@@ -43,34 +44,51 @@ class EpisodeRunner:
         self.step = jax.jit(env.step)
         self.features = jax.jit(features)
 
-        def push(state, kick):  # kicked_episode's push: qvel jumps before the controller acts
-            qvel = state.data.qvel + kick.astype(state.data.qvel.dtype)
-            return state.replace(data=state.data.replace(qvel=qvel), info={**state.info, "angular_velocity": qvel[0]})
-
         self.push = jax.jit(push)
 
-    def episode(self, step: ControllerStep, run: Callable, start, kick_step: int, kick: float, key: jax.Array,
-                length: int) -> dict[str, np.ndarray]:
-        """One episode (see the module docstring): numpy ``features`` (L+1 each), ``reward``, ``invalid`` (L,),
-        and the ``actions`` (L, A) the runtime chose."""
-        keys = _key_data(jax.random.split(key, length))
-        state = self.reset(start[0], start[1])
-        kept, rewards, invalid, actions = [self.features(state)], [], [], []
-        inputs = step.initial_inputs(np.asarray(state.obs), keys[0])
+    def _run(self, step: ControllerStep, run: Callable, state, inputs, keys, length: int) -> tuple:
+        kept, rewards, invalid, actions = [], [], [], []
+        outputs = None
         for t in range(length):
-            if t == kick_step:
-                state = self.push(state, jnp.asarray(kick, jnp.float32))
+            if t > 0:
+                inputs = step.next_inputs(inputs, outputs, np.asarray(state.obs), keys[t])
             outputs = [np.asarray(x) for x in run(*inputs)]
-            action = outputs[0]
-            state = self.step(state, jnp.asarray(action))
+            state = self.step(state, jnp.asarray(outputs[0]))
             kept.append(self.features(state))
             rewards.append(float(state.reward))
             invalid.append(bool(state.info["invalid_action"] > 0))
-            actions.append(action)
-            if t + 1 < length:
-                inputs = step.next_inputs(inputs, outputs, np.asarray(state.obs), keys[t + 1])
-        out = {k: np.stack([np.asarray(f[k]) for f in kept]) for k in kept[0]}
+            actions.append(outputs[0])
+        return state, inputs, outputs, kept, rewards, invalid, actions
+
+    def episode(self, step: ControllerStep, run: Callable, start, kicks, key: jax.Array, trunk_length: int,
+                branch_length: int) -> dict[str, np.ndarray]:
+        """One verdict episode (see the module docstring): the trunk's numpy ``features`` (Lt+1 each), ``reward``,
+        ``invalid`` (Lt,), ``actions`` (Lt, A), and per push of ``kicks`` a branch from the trunk's last state:
+        ``branch_<feature>`` (B, Lb+1), ``branch_reward``, ``branch_invalid`` (B, Lb), ``branch_actions`` (B, Lb, A)
+        — ``VerdictTrace``'s fields plus the actions each runtime chose."""
+        k_trunk, k_branches = jax.random.split(key)
+        keys, branch_keys = _key_data(jax.random.split(k_trunk, trunk_length)), \
+            _key_data(jax.random.split(k_branches, branch_length))
+        state = self.reset(start[0], start[1])
+        first = self.features(state)
+        inputs = step.initial_inputs(np.asarray(state.obs), keys[0])
+        held, inputs, outputs, kept, rewards, invalid, actions = self._run(step, run, state, inputs, keys,
+                                                                           trunk_length)
+        out = {k: np.stack([np.asarray(f[k]) for f in [first, *kept]]) for k in first}
         out.update(reward=np.asarray(rewards, np.float32), invalid=np.asarray(invalid), actions=np.stack(actions))
+        branches = []
+        for kick in np.asarray(kicks, np.float32):
+            pushed = self.push(held, jnp.asarray(kick))
+            b_inputs = step.next_inputs(inputs, outputs, np.asarray(pushed.obs), branch_keys[0])
+            _, _, _, b_kept, b_rewards, b_invalid, b_actions = self._run(step, run, pushed, b_inputs, branch_keys,
+                                                                         branch_length)
+            branches.append((b_kept, b_rewards, b_invalid, b_actions))
+        for k in first:
+            out[f"branch_{k}"] = np.stack([np.stack([np.asarray(kept[-1][k])] + [np.asarray(f[k]) for f in b[0]])
+                                           for b in branches])
+        out.update(branch_reward=np.asarray([b[1] for b in branches], np.float32),
+                   branch_invalid=np.asarray([b[2] for b in branches]),
+                   branch_actions=np.stack([np.stack(b[3]) for b in branches]))
         return out
 
 

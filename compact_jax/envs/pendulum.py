@@ -48,6 +48,8 @@ class PendulumConfig:
     episode_physics_steps: int = 1000
     damping: float = 0.1
     gravity: float = 9.81
+    bob_mass: float = 1.0
+    pole_length: float = 0.5
     torque_limit: float = 1.0
     upright_tolerance_deg: float = 8.0
     image_size: int = 28
@@ -71,6 +73,11 @@ class PendulumConfig:
             raise ValueError(f"image_size={self.image_size} is too small to show the pendulum (need >= 8)")
         if self.frame_stack < 1:
             raise ValueError(f"frame_stack must be >= 1, got {self.frame_stack}")
+        for name in ("bob_mass", "pole_length", "timestep", "gravity"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {getattr(self, name)}")
+        if not (math.isfinite(self.damping) and self.damping >= 0):
+            raise ValueError(f"damping must be finite and >= 0, got {self.damping}")
 
     @classmethod
     def default(cls) -> "PendulumConfig":
@@ -101,11 +108,11 @@ def pendulum_xml(cfg: PendulumConfig) -> str:
           contype="0" conaffinity="0"/>
     <body name="pole" pos="0 0 0">
       <joint name="hinge" type="hinge" axis="0 1 0" damping="{cfg.damping}"/>
-      <geom name="pole" type="capsule" fromto="0 0 0 0 0 0.5" size="0.02" mass="0" material="physics"/>
-      <geom name="mass" type="sphere" pos="0 0 0.5" size="0.05" mass="1" material="physics"/>
-      <geom name="pole_render" type="capsule" fromto="0 0 0 0 0 0.5" size="{cfg.pole_render_radius}" mass="0"
-            material="pole" group="{_RENDER_GROUP}" contype="0" conaffinity="0"/>
-      <geom name="bob_render" type="sphere" pos="0 0 0.5" size="{cfg.bob_render_radius}" mass="0"
+      <geom name="pole" type="capsule" fromto="0 0 0 0 0 {cfg.pole_length}" size="0.02" mass="0" material="physics"/>
+      <geom name="mass" type="sphere" pos="0 0 {cfg.pole_length}" size="0.05" mass="{cfg.bob_mass}" material="physics"/>
+      <geom name="pole_render" type="capsule" fromto="0 0 0 0 0 {cfg.pole_length}" size="{cfg.pole_render_radius}"
+            mass="0" material="pole" group="{_RENDER_GROUP}" contype="0" conaffinity="0"/>
+      <geom name="bob_render" type="sphere" pos="0 0 {cfg.pole_length}" size="{cfg.bob_render_radius}" mass="0"
             material="bob" group="{_RENDER_GROUP}" contype="0" conaffinity="0"/>
     </body>
   </worldbody>

@@ -9,6 +9,12 @@ state, have answers known by construction.
 - ``unstable``: the scripted swing-up until the pole first enters the upright band, then a linear feedback
   ``u = −K·x̂`` on the angle read with noise, with K placed so that the loop at upright has the eigenvalues
   ``{rho, other_pole}`` per agent step: ``rho > 1`` diverges slowly (it arrives, then leaves), ``rho < 1`` holds.
+- ``unstable_retry``: ``unstable`` whose latch lets go once the pole is more than ``RETRY_DEG`` from upright, so the
+  swing-up runs again and catches it again (weakly unstable, yet it keeps coming back: a loop that passes any test
+  of "it returns" and must fail the local ones).
+- ``bias``: the scripted swing-up until in the band, then the scripted LQR about an offset equilibrium ``offset_deg``
+  from upright with the torque that holds the pole still there (a constant bias torque): it settles, still, at
+  the offset.
 - ``oscillate``: the scripted swing-up until in the band, then the scripted LQR tracking a sine of ``amplitude_deg``
   around upright. Feedback on the error alone (no feed-forward) amplifies the reference: the pole swings about 2.6×
   the commanded amplitude at the default 25-step period (the static gain is K₀/(K₀ − mgl) ≈ 2.8). And ±τ_max can
@@ -37,7 +43,8 @@ from compact_jax.envs.pendulum import PendulumConfig, State
 from compact_jax.envs.rollout import Controller
 from compact_jax.envs.scripted import ScriptedController
 
-REFERENCE_KINDS = ("hang", "spin", "unstable", "oscillate")
+REFERENCE_KINDS = ("hang", "spin", "unstable", "unstable_retry", "oscillate", "bias")
+RETRY_DEG = 30.0  # unstable_retry: the latch lets go beyond this angle from upright
 
 
 def _finite(name: str, value: float) -> float:
@@ -94,16 +101,21 @@ class OscillateSettings:
 
 
 class LatchCarry(NamedTuple):
-    """Carry of ``unstable`` and ``oscillate``: the post-latch law's settings, then the latch itself.
+    """Carry of ``unstable``, ``unstable_retry``, ``oscillate`` and ``bias``: the post-latch law's settings, then
+    the latch itself.
 
-    After the latch ``u = −gain·(x̂ − x_ref)``, ``x̂ = (angle + noise_std·N(0, 1), angular_velocity)``,
-    ``x_ref = (amplitude·sin(2π·t/period), its derivative)`` with t the agent steps since ``latch_step``.
+    After the latch ``u = feedforward − gain·(x̂ − x_ref)``, ``x̂ = (angle + noise_std·N(0, 1), angular_velocity)``,
+    ``x_ref = (offset + amplitude·sin(2π·t/period), its derivative)`` with t the agent steps since ``latch_step``;
+    the latch lets go (the swing-up resumes) once ``|angle| > release``.
     """
 
     gain: jax.Array        # (2,) float32
     noise_std: jax.Array   # rad
     amplitude: jax.Array   # rad
     period: jax.Array      # agent steps
+    offset: jax.Array      # rad: the equilibrium the law holds
+    feedforward: jax.Array  # N·m: the torque that holds the pole still at the offset
+    release: jax.Array     # rad: the latch lets go beyond this angle (inf: never)
     latched: jax.Array     # bool: entered the upright band once (never cleared)
     latch_step: jax.Array  # int32: state.info["step"] at the latch (0 until then)
 
@@ -165,14 +177,15 @@ def _latched_act(env_config: PendulumConfig) -> Controller:
 
     def act(carry: LatchCarry, state: State, key):
         angle, velocity, step = state.info["angle"], state.info["angular_velocity"], state.info["step"]
-        enter = ~carry.latched & (jnp.abs(angle) < band)
-        latched = carry.latched | enter
+        held = carry.latched & (jnp.abs(angle) <= carry.release)
+        enter = ~held & (jnp.abs(angle) < band)
+        latched = held | enter
         latch_step = jnp.where(enter, step, carry.latch_step).astype(jnp.int32)
         phase = 2 * jnp.pi * (step - latch_step).astype(jnp.float32) / carry.period
-        ref_angle = carry.amplitude * jnp.sin(phase)
+        ref_angle = carry.offset + carry.amplitude * jnp.sin(phase)
         ref_velocity = carry.amplitude * (2 * jnp.pi / carry.period) / dt * jnp.cos(phase)
         read = angle + carry.noise_std * jax.random.normal(key, (), jnp.float32)
-        hold = jnp.clip(-(carry.gain[0] * (read - ref_angle) + carry.gain[1] * (velocity - ref_velocity)),
+        hold = jnp.clip(carry.feedforward - (carry.gain[0] * (read - ref_angle) + carry.gain[1] * (velocity - ref_velocity)),
                         -limit, limit)
         swing = scripted.action(angle, velocity)[0]
         action = jnp.reshape(jnp.where(latched, hold, swing), (1,))
@@ -181,10 +194,12 @@ def _latched_act(env_config: PendulumConfig) -> Controller:
     return act
 
 
-def _latch_carry(gain, noise_deg: float, amplitude_deg: float, period_steps: float) -> LatchCarry:
+def _latch_carry(gain, noise_deg: float, amplitude_deg: float, period_steps: float, offset_deg: float = 0.0,
+                 feedforward: float = 0.0, release_deg: float = math.inf) -> LatchCarry:
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     return LatchCarry(gain=f32(gain), noise_std=f32(math.radians(noise_deg)), amplitude=f32(math.radians(
-        amplitude_deg)), period=f32(period_steps), latched=jnp.zeros((), bool), latch_step=jnp.zeros((), jnp.int32))
+        amplitude_deg)), period=f32(period_steps), offset=f32(math.radians(offset_deg)), feedforward=f32(feedforward),
+        release=f32(math.radians(release_deg)), latched=jnp.zeros((), bool), latch_step=jnp.zeros((), jnp.int32))
 
 
 # -- constructors: (act, initial carry) -------------------------------------------------------------------------
@@ -206,13 +221,28 @@ def spin(env_config: PendulumConfig | None = None, energy_mgl: float = 2.0) -> t
 
 
 def unstable(env_config: PendulumConfig | None, rho: float, noise_deg: float = 0.5,
-             other_pole: float = 0.5) -> tuple[Controller, LatchCarry]:
+             other_pole: float = 0.5, retry: bool = False) -> tuple[Controller, LatchCarry]:
     """Scripted swing-up, then from the first step in the upright band ``u = −K·x̂`` with eig(Ad − Bd·K) =
-    {rho, other_pole}: near upright the loop grows by ``rho`` per agent step (noise keeps exciting that mode)."""
+    {rho, other_pole}: near upright the loop grows by ``rho`` per agent step (noise keeps exciting that mode).
+    ``retry``: the latch lets go beyond ``RETRY_DEG`` and the swing-up catches the pole again (``unstable_retry``)."""
     env_config = env_config or PendulumConfig.default()
     s = UnstableSettings(rho, noise_deg, other_pole)
     gain = placement_gain(env_config, (s.rho, s.other_pole))
-    return _latched_act(env_config), _latch_carry(gain, s.noise_deg, 0.0, 25)
+    return _latched_act(env_config), _latch_carry(gain, s.noise_deg, 0.0, 25,
+                                                  release_deg=RETRY_DEG if retry else math.inf)
+
+
+def bias(env_config: PendulumConfig | None, offset_deg: float) -> tuple[Controller, LatchCarry]:
+    """Scripted swing-up, then the scripted LQR about ``offset_deg`` from upright plus the constant torque that holds
+    the pole still there, ``u_b = −mgl·sin(offset)/gear``: an equilibrium at the offset, reached and held still."""
+    env_config = env_config or PendulumConfig.default()
+    offset = _finite("offset", offset_deg)
+    if abs(offset) >= 90.0:
+        raise ValueError(f"offset must be within 90 degrees of upright, got {offset_deg}")
+    dyn = HingeDynamics.from_config(env_config)
+    feedforward = -dyn.mgl * math.sin(math.radians(offset)) / dyn.gear
+    return _latched_act(env_config), _latch_carry(lqr_gain(env_config), 0.0, 0.0, 25, offset_deg=offset,
+                                                  feedforward=feedforward)
 
 
 def oscillate(env_config: PendulumConfig | None, amplitude_deg: float,
@@ -230,8 +260,9 @@ def oscillate(env_config: PendulumConfig | None, amplitude_deg: float,
 
 def make_reference(kind: str, value: Any = None,
                    env_config: PendulumConfig | None = None) -> tuple[Controller, Any]:
-    """``(act, carry)`` of a reference by name: ``value`` is RHO for ``unstable``, DEG for ``oscillate``, and
-    None for ``hang`` and ``spin`` (a number or a numeric string, as a command line gives it)."""
+    """``(act, carry)`` of a reference by name: ``value`` is RHO for ``unstable`` and ``unstable_retry``, DEG for
+    ``oscillate`` and ``bias``, and None for ``hang`` and ``spin`` (a number or a numeric string, as a command line
+    gives it)."""
     if kind not in REFERENCE_KINDS:
         raise ValueError(f"unknown reference {kind!r}; choose one of {list(REFERENCE_KINDS)}")
     if kind in ("hang", "spin"):
@@ -239,7 +270,9 @@ def make_reference(kind: str, value: Any = None,
             raise ValueError(f"reference {kind!r} takes no value, got {value!r}")
         return hang(env_config) if kind == "hang" else spin(env_config)
     if value is None:
-        raise ValueError(f"reference {kind!r} needs a value ({'RHO' if kind == 'unstable' else 'DEG'})")
-    if kind == "unstable":
-        return unstable(env_config, rho=_finite("rho", value))
+        raise ValueError(f"reference {kind!r} needs a value ({'RHO' if kind.startswith('unstable') else 'DEG'})")
+    if kind in ("unstable", "unstable_retry"):
+        return unstable(env_config, rho=_finite("rho", value), retry=kind == "unstable_retry")
+    if kind == "bias":
+        return bias(env_config, offset_deg=_finite("offset", value))
     return oscillate(env_config, amplitude_deg=_finite("amplitude", value))

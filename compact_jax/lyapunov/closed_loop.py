@@ -27,6 +27,8 @@ not another compilation.
 from __future__ import annotations
 
 from functools import partial
+import dataclasses
+import math
 from typing import Any, Callable
 
 import jax
@@ -60,18 +62,26 @@ NEVER = 2**30  # a step no episode reaches: the perturbation never starts
 class ActionPerturbation:
     """What happens to the controller's action ``a`` at agent step ``t`` (0-based) before the env clips it:
     negated from ``flip_from`` on, plus Gaussian noise of std ``noise_std`` (clipped to [-1, 1]), and replaced by
-    zero torque from ``drop_from`` on and before ``zero_until`` (a late start). ``none()`` changes nothing; leaves
-    may carry a leading population axis."""
+    zero torque from ``drop_from`` on and before ``zero_until`` (a late start), and — a **basin** of ``basin`` rad —
+    whenever the pole, once it came within ``basin`` of upright, has left it (until it falls past 90°, when the
+    swing-up may catch it again): a controller that catches only within ``basin``. Two mismatches of the loop
+    itself (``experiments.robustness``): the controller's action reaches the motor ``delay`` agent steps late (0 or
+    1), and it sees the frames with Gaussian pixel noise of std ``pixel_noise`` (0–255 units; V still reads the
+    clean frames). ``none()`` changes nothing; leaves may carry a leading population axis."""
 
     noise_std: jax.Array
     drop_from: jax.Array
     flip_from: jax.Array
     zero_until: jax.Array
+    basin: jax.Array
+    delay: jax.Array
+    pixel_noise: jax.Array
 
     @classmethod
     def none(cls) -> "ActionPerturbation":
         return cls(jnp.zeros((), jnp.float32), jnp.asarray(NEVER, jnp.int32), jnp.asarray(NEVER, jnp.int32),
-                   jnp.zeros((), jnp.int32))
+                   jnp.zeros((), jnp.int32), jnp.asarray(jnp.inf, jnp.float32), jnp.zeros((), jnp.int32),
+                   jnp.zeros((), jnp.float32))
 
     @classmethod
     def noise(cls, std: float) -> "ActionPerturbation":
@@ -89,11 +99,38 @@ class ActionPerturbation:
     def late(cls, step: int) -> "ActionPerturbation":
         return cls.none().replace(zero_until=jnp.asarray(step, jnp.int32))
 
-    def __call__(self, action: jax.Array, step: jax.Array, key: jax.Array) -> jax.Array:
+    @classmethod
+    def within(cls, basin_deg: float) -> "ActionPerturbation":
+        return cls.none().replace(basin=jnp.asarray(math.radians(basin_deg), jnp.float32))
+
+    @classmethod
+    def delayed(cls, steps: int = 1) -> "ActionPerturbation":
+        if steps not in (0, 1):
+            raise ValueError(f"an action delay of 0 or 1 agent steps, got {steps}")
+        return cls.none().replace(delay=jnp.asarray(steps, jnp.int32))
+
+    @classmethod
+    def noisy_pixels(cls, std: float) -> "ActionPerturbation":
+        return cls.none().replace(pixel_noise=jnp.asarray(std, jnp.float32))
+
+    def observe(self, obs: jax.Array, key: jax.Array) -> jax.Array:
+        """What the controller sees: the frames with the pixel noise, rounded and clipped to uint8's range."""
+        noisy = jnp.clip(jnp.round(obs.astype(jnp.float32) + self.pixel_noise * jax.random.normal(key, obs.shape)),
+                         0, 255).astype(obs.dtype)
+        return jnp.where(self.pixel_noise > 0, noisy, obs)
+
+    def latch(self, latched: jax.Array, angle: jax.Array) -> jax.Array:
+        """The basin's latch after a step at ``angle``: set inside the basin, cleared past 90° (fallen)."""
+        return (latched | (jnp.abs(angle) <= self.basin)) & (jnp.abs(angle) <= 0.5 * jnp.pi)
+
+    def __call__(self, action: jax.Array, step: jax.Array, key: jax.Array, angle: jax.Array = 0.0,
+                 latched: jax.Array = False) -> jax.Array:
         action = jnp.where(step >= self.flip_from, -action, action)
         noisy = jnp.clip(action + self.noise_std * jax.random.normal(key, action.shape), -1.0, 1.0)
         action = jnp.where(self.noise_std > 0, noisy, action)
-        return jnp.where((step >= self.drop_from) | (step < self.zero_until), jnp.zeros_like(action), action)
+        outside = latched & (jnp.abs(angle) > self.basin)
+        return jnp.where((step >= self.drop_from) | (step < self.zero_until) | outside, jnp.zeros_like(action),
+                         action)
 
 
 def encode(model_cfg: ModelConfig, params, obs: jax.Array) -> jax.Array:
@@ -117,11 +154,15 @@ def make_controller(ctrl_params, cfg: TDMPCConfig, controller: str, policy_fn: P
         return act, carry
 
     def act_perturbed(c, state, key):
-        k_act, k_perturb = jax.random.split(key)
-        action, c = act(c, state, k_act)
-        return perturbation(action, state.info["step"], k_perturb), c
+        c, latched, previous = c
+        k_act, k_perturb, k_pixels = jax.random.split(key, 3)
+        action, c = act(c, state.replace(obs=perturbation.observe(state.obs, k_pixels)), k_act)
+        angle = state.info["angle"]
+        latched = perturbation.latch(latched, angle)
+        action = perturbation(action, state.info["step"], k_perturb, angle, latched)
+        return jnp.where(perturbation.delay > 0, previous, action), (c, latched, action)
 
-    return act_perturbed, carry
+    return act_perturbed, (carry, jnp.zeros((), bool), jnp.zeros((1,), jnp.float32))
 
 
 def _make_controller(ctrl_params, cfg: TDMPCConfig, controller: str, policy_fn: PolicyFn | None):
@@ -247,77 +288,115 @@ def population_closed_loop_v(
                                                           perturbation)
 
 
-# -- verdict episodes: task + hold + a kick (``compact_jax.lyapunov.verdict``) ------------------------------------
+# -- verdict episodes: a trunk (task + hold) and branches from its last state (``compact_jax.lyapunov.verdict``) ----
 @struct.dataclass
 class VerdictTrace:
-    """Traces of verdict (or margin) episodes: ``v``, ``angle``, ``velocity`` at steps 0 … L, ``(..., K, L+1)``;
-    ``reward`` and ``invalid`` (the env refused a non-finite action) of each step, ``(..., K, L)``."""
+    """Traces of verdict (or margin) episodes. The **trunk** (the task and the hold): ``v``, ``angle``, ``velocity``
+    at steps 0 … Lt, ``(..., K, Lt+1)``, ``reward`` and ``invalid`` (the env refused a non-finite action) of each
+    step, ``(..., K, Lt)``. The **branches**, each continued from the trunk's last state after a push of its own:
+    ``branch_v``, ``branch_angle``, ``branch_velocity`` ``(..., K, B, Lb+1)`` (index 0: the trunk's last state, before
+    the push), ``branch_reward``, ``branch_invalid`` ``(..., K, B, Lb)``."""
 
     v: jax.Array
     angle: jax.Array
     velocity: jax.Array
     reward: jax.Array
     invalid: jax.Array
+    branch_v: jax.Array
+    branch_angle: jax.Array
+    branch_velocity: jax.Array
+    branch_reward: jax.Array
+    branch_invalid: jax.Array
 
 
-def kicked_episode(env: PendulumSwingup, act: Controller, carry: Any, features: Callable[[State], Any],
-                   start: jax.Array, kick_step: jax.Array, kick: jax.Array, key: jax.Array, length: int):
-    """One episode of ``length`` steps from ``env.reset_to(*start)`` in which, at step ``kick_step``, the angular
-    velocity jumps by ``kick`` rad/s before the controller acts (a push; the frames show it from the next step on).
-    Returns ``(features of the states 0 … L stacked, rewards (L,), invalid (L,))``. Pure: jit/vmap at the edge."""
+TRACE_FIELDS = tuple(f.name for f in dataclasses.fields(VerdictTrace))
+
+
+def push(state: State, kick: jax.Array) -> State:
+    """The angular velocity jumps by ``kick`` rad/s (a push); the frames show it from the next step on."""
+    qvel = state.data.qvel + jnp.asarray(kick, state.data.qvel.dtype)
+    return state.replace(data=state.data.replace(qvel=qvel), info={**state.info, "angular_velocity": qvel[0]})
+
+
+def branched_episode(env: PendulumSwingup, act: Controller, carry: Any, features: Callable[[State], Any],
+                     start: jax.Array, kicks: jax.Array, key: jax.Array, trunk_length: int, branch_length: int
+                     ) -> dict[str, jax.Array]:
+    """One verdict episode from ``env.reset_to(*start)``: ``trunk_length`` steps, then, from the trunk's last state
+    and controller carry, one branch of ``branch_length`` steps per entry of ``kicks`` ``(B,)``, each pushed by its
+    kick before the controller acts (the pushes are *in place*: every branch starts from the same held state, so a
+    loop is tested against several pushes for the cost of one swing-up). The trunk's keys are ``split(k_trunk,
+    trunk_length)``, every branch's the same ``split(k_branches, branch_length)`` with ``k_trunk, k_branches =
+    split(key)`` (common random numbers: two branches differ only by their pushes, so a branch pushed by 0 is the
+    loop's own unpushed continuation). Returns ``VerdictTrace``'s fields (one episode). Pure: jit/vmap at the
+    edge."""
     state = env.reset_to(start[0], start[1])
+    k_trunk, k_branches = jax.random.split(key)
 
-    def body(c, xs):
+    def body(c, k):
         s, ctrl = c
-        t, k = xs
-        qvel = s.data.qvel + jnp.where(t == kick_step, kick, 0.0).astype(s.data.qvel.dtype)
-        s = s.replace(data=s.data.replace(qvel=qvel), info={**s.info, "angular_velocity": qvel[0]})
         action, ctrl = act(ctrl, s, k)
         s = env.step(s, action)
         return (s, ctrl), {"features": features(s), "reward": s.reward, "invalid": s.info["invalid_action"] > 0}
 
-    _, trace = jax.lax.scan(body, (state, carry), (jnp.arange(length), jax.random.split(key, length)))
-    stacked = jax.tree.map(lambda first, rest: jnp.concatenate([first[None], rest]), features(state),
-                           trace["features"])
-    return stacked, trace["reward"], trace["invalid"]
+    (held, ctrl), trunk = jax.lax.scan(body, (state, carry), jax.random.split(k_trunk, trunk_length))
+    first = features(state)
+    last = jax.tree.map(lambda x: x[-1], trunk["features"])
+
+    branch_keys = jax.random.split(k_branches, branch_length)
+
+    def branch(kick):
+        _, tr = jax.lax.scan(body, (push(held, kick), ctrl), branch_keys)
+        return tr
+
+    branches = jax.vmap(branch)(kicks)
+    trunk_f = jax.tree.map(lambda a, rest: jnp.concatenate([a[None], rest]), first, trunk["features"])
+    branch_f = jax.tree.map(lambda a, rest: jnp.concatenate([jnp.broadcast_to(a, (kicks.shape[0],) + a.shape)[:, None],
+                                                             rest], axis=1), last, branches["features"])
+    return {"v": trunk_f["v"], "angle": trunk_f["angle"], "velocity": trunk_f["velocity"], "reward": trunk["reward"],
+            "invalid": trunk["invalid"], "branch_v": branch_f["v"], "branch_angle": branch_f["angle"],
+            "branch_velocity": branch_f["velocity"], "branch_reward": branches["reward"],
+            "branch_invalid": branches["invalid"]}
 
 
-def verdict_starts(keys: jax.Array, kick: float) -> tuple[jax.Array, jax.Array, jax.Array]:
+def verdict_starts(keys: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Per episode key: the start ``(angle, velocity)`` — the task's, as ``env.reset`` draws it from the first half
-    of ``split(key)`` — the signed kick (random sign) and the controller's key."""
+    of ``split(key)`` — a random sign (for the large kick) and the controller's key."""
 
     def one(key):
         k_reset, k_act = jax.random.split(key)
         angle = jax.random.uniform(k_reset, (), minval=-jnp.pi, maxval=jnp.pi)
         k_act, k_sign = jax.random.split(k_act)
         sign = jnp.where(jax.random.bernoulli(k_sign), 1.0, -1.0)
-        return jnp.stack([angle, jnp.zeros(())]), sign * kick, k_act
+        return jnp.stack([angle, jnp.zeros(())]), sign, k_act
 
     return jax.vmap(one)(keys)
 
 
-def _tdmpc_kicked(ref_params, ctrl_params, v_variables, starts, kick_steps, kicks, keys, perturbation, *, env, cfg,
-                  lyap_cfg, controller, length, policy_fn):
+def _tdmpc_branched(ref_params, ctrl_params, v_variables, starts, kicks, keys, perturbation, *, env, cfg, lyap_cfg,
+                    controller, trunk_length, branch_length, policy_fn):
     act, carry = make_controller(ctrl_params, cfg, controller, policy_fn, perturbation)
     features = v_features(ref_params, v_variables, cfg, lyap_cfg)
 
-    def one(start, kick_step, kick, key):
-        stacked, reward, invalid = kicked_episode(env, act, carry, features, start, kick_step, kick, key, length)
-        return VerdictTrace(stacked["v"], stacked["angle"], stacked["velocity"], reward, invalid)
+    def one(start, kick, key):
+        return VerdictTrace(**branched_episode(env, act, carry, features, start, kick, key, trunk_length,
+                                               branch_length))
 
-    return jax.vmap(one)(starts, kick_steps, kicks, keys)
+    return jax.vmap(one)(starts, kicks, keys)
 
 
-@partial(jax.jit, static_argnames=_STATIC)
-def population_kicked_v(ref_params, population_params, v_variables, starts, kick_steps, kicks, keys, *,
-                        env: PendulumSwingup, cfg: TDMPCConfig, lyap_cfg: LyapunovConfig, controller: str = "policy",
-                        length: int | None = None, policy_fn: PolicyFn | None = None,
-                        perturbation: ActionPerturbation | None = None) -> VerdictTrace:
-    """Kicked episodes (``kicked_episode``) of ``P`` TD-MPC controllers (a leading axis on every leaf of
+_BRANCHED = ("env", "cfg", "lyap_cfg", "controller", "trunk_length", "branch_length", "policy_fn")
+
+
+@partial(jax.jit, static_argnames=_BRANCHED)
+def population_verdict_v(ref_params, population_params, v_variables, starts, kicks, keys, *,
+                         env: PendulumSwingup, cfg: TDMPCConfig, lyap_cfg: LyapunovConfig, controller: str = "policy",
+                         trunk_length: int, branch_length: int, policy_fn: PolicyFn | None = None,
+                         perturbation: ActionPerturbation | None = None) -> VerdictTrace:
+    """Verdict episodes (``branched_episode``) of ``P`` TD-MPC controllers (a leading axis on every leaf of
     ``population_params``, and of ``perturbation`` if given), each on the same ``K`` episodes: ``starts`` ``(K, 2)``,
-    ``kick_steps``, ``kicks`` ``(K,)``, ``keys`` ``(K,)``; scored by V on the dense reference encoder. Traces
-    ``(P, K, length + 1)``."""
-    run = partial(_tdmpc_kicked, env=env, cfg=cfg, lyap_cfg=lyap_cfg, controller=controller, length=length,
-                  policy_fn=policy_fn)
-    return jax.vmap(run, in_axes=(None, 0, None, None, None, None, None, 0))(
-        ref_params, population_params, v_variables, starts, kick_steps, kicks, keys, perturbation)
+    ``kicks`` ``(K, B)`` (every episode's branch pushes), ``keys`` ``(K,)``; scored by V on the dense reference
+    encoder. Traces ``(P, K, ...)``."""
+    run = partial(_tdmpc_branched, env=env, cfg=cfg, lyap_cfg=lyap_cfg, controller=controller,
+                  trunk_length=trunk_length, branch_length=branch_length, policy_fn=policy_fn)
+    return jax.vmap(run, in_axes=(None, 0, None, None, None, None, 0))(
+        ref_params, population_params, v_variables, starts, kicks, keys, perturbation)

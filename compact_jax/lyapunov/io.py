@@ -27,6 +27,7 @@ import numpy as np
 from compact_jax import checkpoint
 from compact_jax.lyapunov.metrics import StabilityCriteria
 from compact_jax.lyapunov.model import LyapunovConfig, abstract_variables
+from compact_jax.lyapunov.verdict import PhysicalCriteria
 
 LYAPUNOV_FORMAT = "compact_jax.lyapunov"
 FORMAT_VERSION = 1
@@ -57,9 +58,11 @@ def save_lyapunov(
     ref_params,
     criteria: StabilityCriteria,
     info: dict[str, Any] | None = None,
+    physical: dict[str, PhysicalCriteria] | None = None,
 ) -> Path:
     """Write V (``variables`` of ``LyapunovNet(cfg)``) trained on the encoder of ``ref_params``, with the criteria
-    calibrated for it, to ``path``."""
+    calibrated for it (V's and, with ``physical``, the physical part's per controller: ``verdict.PhysicalCriteria``),
+    to ``path``."""
     found, expected = checkpoint.tree_shapes(variables), checkpoint.tree_shapes(abstract_variables(cfg))
     if found != expected:
         raise ValueError(f"variables do not match LyapunovConfig {cfg}: {sorted(set(found) ^ set(expected))[:5]}")
@@ -68,6 +71,7 @@ def save_lyapunov(
         "version": FORMAT_VERSION,
         "config": cfg.to_dict(),
         "criteria": criteria.to_dict(),
+        **({} if physical is None else {"physical_criteria": {k: c.to_dict() for k, c in physical.items()}}),
         "encoder_fingerprint": encoder_fingerprint(ref_params),
         "arrays": found,
         "info": info or {},
@@ -94,6 +98,12 @@ def load_lyapunov(path: str | os.PathLike, ref_params=None) -> tuple[LyapunovCon
         cfg = LyapunovConfig.from_dict(metadata["config"])
     except (KeyError, ValueError, TypeError) as e:
         raise ValueError(f"Lyapunov checkpoint {path} is corrupt: bad config in {checkpoint.METADATA} ({e})") from e
+    if "criteria" in metadata:  # (one written before the criteria were calibrated with V has none: load_criteria)
+        try:
+            StabilityCriteria.from_dict(metadata["criteria"])
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"Lyapunov checkpoint {path} is corrupt: bad criteria in {checkpoint.METADATA} ({e})"
+                             ) from None
     if ref_params is not None:
         latent_dim = jax.eval_shape(lambda p: p, ref_params)["params"]["encoder"]["Dense_0"]["bias"].shape[0]
         if latent_dim != cfg.latent_dim:
@@ -112,8 +122,30 @@ def load_lyapunov(path: str | os.PathLike, ref_params=None) -> tuple[LyapunovCon
 def load_criteria(metadata: dict[str, Any]) -> StabilityCriteria:
     """The ``StabilityCriteria`` stored with a V (``load_lyapunov``'s metadata); a V saved without them (an older
     format) raises ``ValueError``: retrain it."""
+    if "criteria" not in metadata:
+        raise ValueError("this Lyapunov checkpoint carries no valid stability criteria (written before they were "
+                         "calibrated with V); retrain it with `python -m experiments.train_lyapunov`")
     try:
         return StabilityCriteria.from_dict(metadata["criteria"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise ValueError("this Lyapunov checkpoint carries no valid stability criteria (written before they were "
-                         "calibrated with V); retrain it with `python -m experiments.train_lyapunov`") from e
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"this Lyapunov checkpoint's stability criteria are invalid ({e}); recalibrate them with "
+                         "`python -m experiments.train_lyapunov --recalibrate --out <its folder>`") from None
+
+
+def load_physical_criteria(metadata: dict[str, Any], controller: str) -> PhysicalCriteria:
+    """The physical part's ``PhysicalCriteria`` of the dense ``controller`` loop, calibrated with a V
+    (``load_lyapunov``'s metadata); a V calibrated before the verdict had its physical part, or without that
+    controller, raises ``ValueError``: recalibrate it."""
+    stored = metadata.get("physical_criteria")
+    if not isinstance(stored, dict) or not stored:
+        raise ValueError("this Lyapunov checkpoint carries no physical criteria (calibrated before the verdict had its "
+                         "physical part); recalibrate it with `python -m experiments.train_lyapunov --recalibrate "
+                         "--out <its folder> --calib-controllers policy plan`")
+    if controller not in stored:
+        raise ValueError(f"this Lyapunov checkpoint's physical criteria were calibrated on the {sorted(stored)} loops, "
+                         f"not on {controller!r}; recalibrate it with `python -m experiments.train_lyapunov "
+                         f"--recalibrate --out <its folder> --calib-controllers {' '.join(sorted(stored))} {controller}`")
+    try:
+        return PhysicalCriteria.from_dict(stored[controller])
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"this Lyapunov checkpoint's physical criteria of {controller!r} are invalid: {e}") from e

@@ -51,17 +51,28 @@ class StabilityCriteria:
     rise_tol: float = 0.5
     hold: int = 20
     v_scale: float = 40.0
+    level: float | None = None
 
     def __post_init__(self):
-        for name in ("band", "final", "v_scale"):
+        if self.level is None:
+            object.__setattr__(self, "level", self.band)
+        for name in ("band", "final", "v_scale", "rise_tol", "level"):
+            x = getattr(self, name)
+            if isinstance(x, bool) or not isinstance(x, (int, float, np.floating, np.integer)) or not math.isfinite(x):
+                raise ValueError(f"{name} must be a finite number, got {x!r}")
+        for name in ("band", "final", "v_scale", "level"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not self.rise_tol >= 0:
             raise ValueError(f"rise_tol must be >= 0, got {self.rise_tol}")
+        if isinstance(self.hold, bool) or not isinstance(self.hold, (int, np.integer)):
+            raise ValueError(f"hold must be an integer, got {self.hold!r}")
         if self.final > self.band:
             raise ValueError(f"final ({self.final}) must not exceed band ({self.band})")
         if self.hold < 1:
             raise ValueError(f"hold must be >= 1, got {self.hold}")
+        if self.level > self.band:
+            raise ValueError(f"level ({self.level}) must not exceed band ({self.band})")
 
     @classmethod
     def default(cls) -> "StabilityCriteria":
@@ -72,9 +83,10 @@ class StabilityCriteria:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "StabilityCriteria":
-        """Inverse of ``to_dict``; unknown or missing keys raise ``ValueError``."""
+        """Inverse of ``to_dict``; unknown or missing keys raise ``ValueError`` (``level`` may be missing: criteria
+        calibrated before it had none, so theirs is the band)."""
         names = {f.name for f in dataclasses.fields(cls)}
-        if not isinstance(d, dict) or set(d) != names:
+        if not isinstance(d, dict) or not names - {"level"} <= set(d) <= names:
             found = sorted(d) if isinstance(d, dict) else type(d).__name__
             raise ValueError(f"not a StabilityCriteria dict: fields {found}, expected {sorted(names)}")
         return cls(**d)
@@ -222,8 +234,8 @@ def to_python(tree: Any) -> Any:
 
 # -- calibration and validation of the verdict (numpy, host side) -------------------------------------------------
 def calibrate_criteria(v: np.ndarray, angle: np.ndarray, v_still: np.ndarray, v_hanging: float, hold: int = 20,
-                       tolerance_deg: float = 8.0, balance_after: int = 5, quantile: float = 1.0
-                       ) -> tuple[StabilityCriteria, dict]:
+                       tolerance_deg: float = 8.0, balance_after: int = 5, quantile: float = 1.0,
+                       level_window: int | None = None) -> tuple[StabilityCriteria, dict]:
     """``StabilityCriteria`` from a calibration split of the dense loop: V traces ``v`` and hinge angles ``angle``
     ``(N, T+1)`` of ``N`` task episodes (not used to train V), and ``v_still``: V of the pole held still at angles
     across the balancing dead zone (the pixel jitter at the top, without the loop's motion).
@@ -232,7 +244,10 @@ def calibrate_criteria(v: np.ndarray, angle: np.ndarray, v_still: np.ndarray, v_
       each calibration episode's states from ``balance_after`` steps after it settled by angle (within
       ``tolerance_deg`` for good), and at least the largest V of ``v_still``;
     - ``rise_tol``: the ``quantile`` of ``max_rise`` (climb of V above the band) over the calibration episodes that
-      settle.
+      settle;
+    - ``level`` (with ``level_window``, the verdict's hold: the traces' last ``level_window`` steps): the
+      ``quantile`` of the mean V over those steps, over the episodes that settle (at most the band); without it the
+      band.
 
     A quantile, not the maximum: the maximum of ``N`` episodes is one outlier (τ = 6.47 let setbacks of 14 % of
     V(hanging) pass); at ``quantile`` q each criterion rejects a fresh dense episode with probability about 1 − q
@@ -251,11 +266,13 @@ def calibrate_criteria(v: np.ndarray, angle: np.ndarray, v_still: np.ndarray, v_
     t = np.arange(v.shape[1])[None]
     balancing = settled[:, None] & (t >= truth["angle_settle_step"][:, None] + balance_after)
     per_episode_floor = np.where(balancing, v, -np.inf).max(axis=1)[settled]
-    band = float(max(_upper_quantile(per_episode_floor, quantile), np.max(v_still)))
+    band = float(max(upper_quantile(per_episode_floor, quantile), np.max(v_still)))
     probe = StabilityCriteria(band=band, final=band, rise_tol=0.0, hold=hold, v_scale=float(v_hanging))
     max_rise = np.asarray(episode_metrics(v[settled].astype(np.float32), probe)["max_rise"])
-    criteria = StabilityCriteria(band=band, final=band, rise_tol=_upper_quantile(max_rise, quantile), hold=hold,
-                                 v_scale=float(v_hanging))
+    held_mean = v[settled][:, -level_window:].mean(axis=1) if level_window else np.asarray([band])
+    level = min(band, upper_quantile(held_mean, quantile))
+    criteria = StabilityCriteria(band=band, final=band, rise_tol=upper_quantile(max_rise, quantile), hold=hold,
+                                 v_scale=float(v_hanging), level=level)
     n = int(settled.sum())
     rank = min(n, math.ceil(quantile * (n + 1)))
     info = {
@@ -265,6 +282,9 @@ def calibrate_criteria(v: np.ndarray, angle: np.ndarray, v_still: np.ndarray, v_
         "false_rejection_bound": (n - rank + 1) / (n + 1),
         "band_false_rejections": int(np.sum(per_episode_floor > band)),
         "rise_false_rejections": int(np.sum(max_rise > criteria.rise_tol)),
+        "level_false_rejections": int(np.sum(held_mean > criteria.level)),
+        "held_mean_v_quantiles": dict(zip(("50", "90", "99", "max"),
+                                          np.percentile(held_mean, [50, 90, 99, 100]).round(5).tolist())),
         "balancing_v_quantiles": dict(zip(("50", "90", "99", "max"),
                                           np.percentile(per_episode_floor, [50, 90, 99, 100]).round(4).tolist())),
         "still_pole_v_max": float(np.max(v_still)),
@@ -274,7 +294,7 @@ def calibrate_criteria(v: np.ndarray, angle: np.ndarray, v_still: np.ndarray, v_
     return criteria, info
 
 
-def _upper_quantile(x: np.ndarray, q: float) -> float:
+def upper_quantile(x: np.ndarray, q: float) -> float:
     """The conformal upper quantile: the ``⌈q (N + 1)⌉``-th smallest of ``N`` values (the largest if beyond)."""
     x = np.sort(np.asarray(x, np.float64).ravel())
     return float(x[min(x.size, math.ceil(q * (x.size + 1))) - 1])

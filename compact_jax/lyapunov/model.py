@@ -32,6 +32,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from compact_jax.fields import check_field_types
+
 CONSTANTS = "constants"
 _ACTIVATIONS = {"tanh": jnp.tanh, "softplus": jax.nn.softplus}
 
@@ -80,12 +82,14 @@ class LyapunovConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "LyapunovConfig":
-        """Inverse of ``to_dict``; unknown or missing keys raise ``ValueError``."""
+        """Inverse of ``to_dict``; unknown or missing keys and a field of the wrong type raise ``ValueError``."""
         names = {f.name for f in dataclasses.fields(cls)}
         if not isinstance(d, dict) or set(d) != names:
             found = sorted(d) if isinstance(d, dict) else type(d).__name__
             raise ValueError(f"not a LyapunovConfig dict: fields {found}, expected {sorted(names)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        values = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        check_field_types(cls, values, "config")  # each field's type (a NaN eps, a "50" latent_dim), named
+        return cls(**values)
 
 
 class _ZeroPreservingDense(nn.Module):

@@ -1,47 +1,53 @@
-"""The stability verdict a control engineer can sign: horizon-free, perturbation-tested, with a stated confidence.
+"""The stability verdict a control engineer can sign, in two named parts, with a stated confidence.
 
-A verdict episode is longer than the task's (COM-PACT's Sec. "Performance Evaluation Function" judges the 125 task
-steps only, which cannot see a loop that settles and then slowly diverges):
+A **verdict episode** (``closed_loop.branched_episode``) is a *trunk* and three *branches* continued from the trunk's
+last state (all times in agent steps of 0.16 s):
 
-1. **task** (``T`` = 125 agent steps) from the task's random start: the swing-up; its reward is the return;
-2. **hold** (``hold_steps``): the loop goes on; V must have entered the band by the end of the task and stay in it
-   for the whole hold, with no climb above the rise tolerance on the way (``metrics.episode_metrics`` over steps
-   0 … T + hold, ``hold = hold_steps``) and ``V ≤ ρ₀`` at its end;
-3. **kick** (``recover_steps``): at step ``T + hold`` the angular velocity jumps by ``±kick`` rad/s (a push while
-   balancing); the loop must bring V back into the band for the last ``criteria.hold`` steps, and the physical loop
-   must *contract*: the largest |θ| over those last steps is at most ``max_contraction`` times the largest |θ| over
-   the ``contraction_window`` steps after the kick. The default 1 rad/s is more than the shipped pixel policy absorbs
-   in place (its margin is 0.4 rad/s): it usually falls and swings up again, so this phase tests that the loop
-   *returns* and settles again. Slow divergence is caught by the hold and the return together: ``unstable:1.01``
-   (growth 1.01 per step at upright; from a quiet start it can hold the band for 50–600 steps) leaves V's band
-   during the hold in 81 % of episodes and never returns after the push (contraction ≥ 0.95, the dense loop 0.011–
-   0.024). A push inside the balancing basin (≤ the margin) would measure the local growth rate directly; that is
-   the margin's job (below), not the verdict's.
+1. **task** (``T`` = 125 steps) from the task's random start: the swing-up; its reward is the return;
+2. **hold** (``hold_steps``): the loop goes on, unpushed — long enough to see an in-band oscillation, an offset or a
+   slow drift;
+3. from the held state, three branches of ``branch_steps`` each: two **pushes in place** of ``±local_kick`` rad/s
+   (≈ ½ the dense loop's margin: the loop should absorb them without falling — the *local* test), and the **large
+   kick** of ``±kick`` rad/s (random sign; beyond the dense loop's margin, so it usually falls and swings up again —
+   the *region-of-attraction* test).
 
-   A least-squares ARX fit of the true state near upright over the recovery (``local_spectral_radius``) is reported
-   beside it, not judged: on the pixel loop at rest it is fitted to quantisation noise (radius > 1 on 4 % of dense
-   episodes that recovered to 2 % of the push).
+Each episode is judged twice (``episode_verdict``):
 
-An episode is *certified* when all three hold and the controller's parameters and actions are finite and its task
-return is > 0 (a loop that earns nothing is no controller). The physical truth (``settled``) asks the same of the
-hinge angle: within 8° of upright from some step ≤ T through the whole hold, and again for the last
-``criteria.hold`` steps after the kick.
+- **physical** — what the simulator knows about the true state. *converges*: within 8° of upright from some step
+  ≤ ``T`` through the hold; *still*: over the last ``hold_window`` steps of the hold (by default the whole hold)
+  the RMS, the mean and the largest |θ| and the largest |θ̇| are within the dense loop's calibrated quantiles
+  (``PhysicalCriteria``: an in-band oscillation, an offset equilibrium or a creeping drift fails — a loop that grows
+  by 1.003 per step from a 1° deviation is 1.8° off by the end of a 200-step hold, where the dense pixel policy's
+  |θ| never exceeded 4.5° and its RMS 1.8° in 128 episodes, and loops weakly unstable at upright drift out of the
+  8° band within such a hold in most episodes); *local*: after each push in place the excursion is no larger than
+  the dense loop's calibrated quantile (so the pole does not fall), it is back within 8° for the last
+  ``criteria.hold`` steps, and the envelope of |θ| has decayed back to the loop's own unpushed level at least as far
+  as the dense loop's calibrated quantile (``decay_ratio``: what is left of the push over the last ``decay_window``
+  steps, above the hold's largest |θ|, relative to the push's excursion); *returns*: after the large kick back within 8° for the last ``criteria.hold`` steps
+  and *contracting* (the largest |θ| there ≤ ``max_contraction`` of the largest over the ``contraction_window`` steps
+  after the kick); *finite* states, actions and parameters; *earns* a task return > 0.
+- **lyapunov** — COM-PACT's criterion on V (Sec. "Performance Evaluation Function", in absolute units,
+  ``metrics.StabilityCriteria``): V in the band by the end of the task and through the hold with no climb above τ,
+  its mean over the hold window no higher than the dense loops' calibrated quantile (``level``: the ultimate bound
+  in V — the band is V's noise ceiling, ≈ 30× where the dense loop sits, so an offset or an oscillation stays under
+  the band but lifts the held mean), and back in the band at the end of every branch; finite; earns.
 
-A fraction over ``n`` episodes is an estimate: ``clopper_pearson`` gives its exact two-sided 95 % interval (and
-``same_rate_p`` Fisher's exact test of two such fractions), and a
-controller is called **stable** only where the one-sided 95 % lower bound of its certified rate, on the starts where
-the dense loop is certified, is ≥ ``1 − risk`` (``stable_at_risk``); with no failure that needs
-``episodes_for_risk(risk)`` episodes (59 at risk 0.05; 100/100 states "≥ 97.0 % at 95 % confidence").
+A controller's episodes give each part a count, a rate and its 95 % Clopper–Pearson interval (``rate``); the **gate**
+(``criterion``: ``both`` by default, or ``physical`` / ``lyapunov``) is what a verification tests, sequentially
+(``sequential.SequentialTest``: "rate ≤ 1 − risk" against "rate ≥ 1 − risk/2", stated α and β). What each part
+proves and what it does not: the physical part is a sampled statement about the true state of *this* simulator
+(the pushes, the hold, the starts), not a proof for all states; the Lyapunov part is what a learned certificate on the
+latents says — it can reject loops that physically settle (its rise rule is transient-sensitive), and it sees an
+offset or an in-band oscillation only through ``level``, as far as V's shape near upright separates them from the
+dense loop's jitter (V is not symmetric in θ: an offset to one side lifts it much more than to the other).
 
-The **disturbance margin** (``margin``): verdict episodes (the loop swings up and holds, as in the task) whose push
-at step ``T + hold`` has the sizes ``margin_kicks`` (both signs, ``margin_starts`` starts each); the margin is the
-largest kick from which every smaller or equal kick recovered (after the push, the pole back within 8° for the last
-``criteria.hold`` steps and never beyond 90°: not knocked over). Started from a still pole at the top instead, the
-pixel policy does not balance (three identical frames are not a state it has seen) and every "recovery" was a new
-swing-up. A pruned loop that is nominally stable but lost its margin is
-what breaks on hardware.
+The **disturbance margin** (``margin``): margin episodes are verdict trunks whose branches are pushes of every size
+of ``margin_kicks``, both signs, on ``margin_starts`` starts (so ``2·margin_starts`` episodes per size); the margin is
+the largest push from which this and every smaller one recovered in every episode (back within 8° for the last
+``criteria.hold`` steps and never beyond 90°), reported with each size's recovered rate and interval. A pruned loop
+keeps the dense loop's margin within ``margin_tolerance`` or the physical part fails it.
 
-Host-side numpy on traces (``closed_loop.verdict_closed_loop``, ``closed_loop.margin_closed_loop`` make them).
+Host-side numpy on traces (``closed_loop.population_verdict_v`` makes them).
 """
 
 from __future__ import annotations
@@ -56,43 +62,98 @@ from compact_jax.lyapunov.metrics import StabilityCriteria, episode_metrics
 from compact_jax.presets import preset
 
 UPRIGHT_DEG = 8.0  # the task's upright band (dm_control's), the physical truth's tolerance
-# The parts of ``episode_verdict``'s certificate, each of which must hold (what a rejection reports as failed).
-VERDICT_PARTS = ("finite", "earns", "v_held", "v_recovered", "contracts")
+FALL_DEG = 90.0  # a pole pushed beyond this has fallen
+CRITERIA = ("both", "physical", "lyapunov")  # what the gate asks
+PARTS = ("physical", "lyapunov")
+# The tests of each part, each of which must hold (what a rejection reports as failed).
+PHYSICAL_TESTS = ("finite", "earns", "converges", "still", "local", "returns")
+LYAPUNOV_TESTS = ("finite", "earns", "v_held", "v_level", "v_branches")
+LOCAL_BRANCHES = (0, 1)  # the pushes in place, + and −
+KICK_BRANCH = 2  # the large kick
+
+
+@dataclasses.dataclass(frozen=True)
+class PhysicalCriteria:
+    """The physical part's thresholds, calibrated on the dense loop at a stated quantile (``calibrate_physical``):
+    over the hold window the RMS of θ (``rms_deg``), |mean θ| (``offset_deg``), the largest |θ| (``max_deg``) and
+    the largest |θ̇| (``speed``, rad/s); after a push in place the largest excursion |θ| (``peak_deg``) and the envelope ratio (``decay``).
+    Stored with V (``lyapunov.io``)."""
+
+    rms_deg: float = 2.0
+    offset_deg: float = 1.5
+    max_deg: float = 5.0
+    speed: float = 1.5
+    peak_deg: float = 8.0
+    decay: float = 0.5
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            x = getattr(self, f.name)
+            # decay may be 0 (every calibration push left nothing above the loop's own level); the rest are sizes
+            number = not isinstance(x, bool) and isinstance(x, (int, float)) and math.isfinite(x)
+            if not (number and (x >= 0 if f.name == "decay" else x > 0)):
+                raise ValueError(f"physical criterion {f.name} must be a finite number "
+                                 f"{'>= 0' if f.name == 'decay' else '> 0'}, got {x!r}")
+
+    def to_dict(self) -> dict[str, float]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "PhysicalCriteria":
+        names = {f.name for f in dataclasses.fields(cls)}
+        if not isinstance(d, dict) or set(d) != names:
+            found = sorted(d) if isinstance(d, dict) else type(d).__name__
+            raise ValueError(f"not a PhysicalCriteria dict: fields {found}, expected {sorted(names)}")
+        return cls(**d)
 
 
 @dataclasses.dataclass(frozen=True)
 class VerdictConfig:
     """Settings of the verdict (module docstring). Steps are agent steps (0.16 s each)."""
 
-    hold_steps: int = 100
+    hold_steps: int = 200
+    hold_window: int = 200
+    branch_steps: int = 75
+    local_kick: float = 0.2
     kick: float = 1.0
-    recover_steps: int = 75
+    decay_window: int = 15
     contraction_window: int = 25
     max_contraction: float = 0.5
-    local_lag: int = 3
-    local_max_angle_deg: float = 30.0
-    local_min_samples: int = 20
+    criterion: str = "both"
     risk: float = 0.05
     confidence: float = 0.95
-    margin_kicks: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0, 1.5, 2.0)
-    margin_starts: int = 2
+    beta: float = 0.05
+    max_episodes: int = 200
+    margin_kicks: tuple[float, ...] = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.6, 1.0)
+    margin_starts: int = 10
+    margin_tolerance: float = 0.1
 
     def __post_init__(self):
-        for name in ("hold_steps", "recover_steps", "contraction_window", "local_lag", "local_min_samples",
-                     "margin_starts"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not (math.isfinite(self.kick) and self.kick > 0):
-            raise ValueError(f"kick must be finite and > 0, got {self.kick}")
-        if not 0 < self.risk < 1 or not 0 < self.confidence < 1:
-            raise ValueError(f"risk and confidence must be in (0, 1), got {self.risk}, {self.confidence}")
+        for name in ("hold_steps", "hold_window", "branch_steps", "decay_window", "contraction_window",
+                     "margin_starts", "max_episodes"):
+            x = getattr(self, name)
+            if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {x!r}")
+        for name in ("kick", "local_kick"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {getattr(self, name)}")
+        if self.criterion not in CRITERIA:
+            raise ValueError(f"criterion must be one of {CRITERIA}, got {self.criterion!r}")
+        if not 0 < self.risk < 1 or not 0.5 < self.confidence < 1 or not 0 < self.beta < 0.5:
+            raise ValueError(f"risk in (0, 1), confidence in (0.5, 1) and beta in (0, 0.5), got {self.risk}, "
+                             f"{self.confidence}, {self.beta}")
         if not self.margin_kicks or any(not (math.isfinite(k) and k > 0) for k in self.margin_kicks) \
-                or list(self.margin_kicks) != sorted(self.margin_kicks):
+                or list(self.margin_kicks) != sorted(set(self.margin_kicks)):
             raise ValueError(f"margin_kicks must be increasing finite kicks > 0, got {self.margin_kicks}")
-        if not 0 < self.max_contraction < 1 or not math.isfinite(self.local_max_angle_deg):
+        if not (math.isfinite(self.margin_tolerance) and self.margin_tolerance >= 0):
+            raise ValueError(f"margin_tolerance must be finite and >= 0, got {self.margin_tolerance}")
+        if not 0 < self.max_contraction < 1:
             raise ValueError(f"max_contraction must be in (0, 1), got {self.max_contraction}")
-        if self.contraction_window + 20 > self.recover_steps:
-            raise ValueError(f"recover_steps ({self.recover_steps}) must exceed contraction_window + 20")
+        if self.hold_window > self.hold_steps:
+            raise ValueError(f"hold_window ({self.hold_window}) must not exceed hold_steps ({self.hold_steps})")
+        if self.contraction_window + 20 > self.branch_steps or 2 * self.decay_window > self.branch_steps:
+            raise ValueError(f"branch_steps ({self.branch_steps}) must exceed contraction_window + 20 and "
+                             f"2 x decay_window")
 
     @preset
     def default(cls) -> "VerdictConfig":
@@ -100,24 +161,35 @@ class VerdictConfig:
 
     @preset
     def tiny(cls) -> "VerdictConfig":
-        """For tests: short phases, two margin kicks."""
-        return cls(hold_steps=10, recover_steps=30, contraction_window=8, local_min_samples=8, margin_kicks=(0.5, 2.0),
-                   margin_starts=1)
+        """For tests: a short hold, two margin kicks, one margin start; the branches as long as the default's, since
+        a fall after the large kick and a new swing-up need them."""
+        return cls(hold_steps=12, hold_window=12, margin_kicks=(0.5, 2.0), margin_starts=1)
 
     def replace(self, **changes) -> "VerdictConfig":
         return dataclasses.replace(self, **changes)
 
-    def length(self, task_steps: int) -> int:
-        """Agent steps of one verdict episode."""
-        return task_steps + self.hold_steps + self.recover_steps
-
-    def kick_step(self, task_steps: int) -> int:
+    def trunk_length(self, task_steps: int) -> int:
+        """Agent steps of a verdict episode's trunk (task + hold)."""
         return task_steps + self.hold_steps
 
-    def settle_by(self, task_steps: int) -> int:
-        """The latest step from which V may stay in the band for the hold phase to pass (``episode_verdict``'s
-        ``v_held``: its ``kick_step + 1`` states must end with ``hold_steps`` in the band)."""
-        return self.kick_step(task_steps) + 1 - self.hold_steps
+    def steps(self, task_steps: int) -> int:
+        """Agent steps one verdict episode runs: the trunk and its three branches."""
+        return self.trunk_length(task_steps) + len(LOCAL_BRANCHES + (KICK_BRANCH,)) * self.branch_steps
+
+    def branch_kicks(self, signs) -> np.ndarray:
+        """Per episode (the large kick's random ``signs`` ``(K,)``), the pushes of its branches ``(K, 3)``: +local,
+        −local, sign·kick."""
+        signs = np.asarray(signs, np.float32).reshape(-1, 1)
+        local = np.broadcast_to(np.asarray([self.local_kick, -self.local_kick], np.float32), (signs.shape[0], 2))
+        return np.concatenate([local, signs * np.float32(self.kick)], axis=1)
+
+    def sequential(self, max_episodes: int | None = None, alpha: float | None = None):
+        """The verification's sequential test at this risk (``sequential.SequentialTest.at_risk``), with error rate
+        ``alpha`` (default ``1 − confidence``; a confirmation spends a share of it)."""
+        from compact_jax.lyapunov.sequential import SequentialTest
+
+        return SequentialTest.at_risk(self.risk, 1.0 - self.confidence if alpha is None else alpha, self.beta,
+                                      self.max_episodes if max_episodes is None else max_episodes)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -149,7 +221,7 @@ def lower_bound(k: int, n: int, confidence: float = 0.95) -> float:
 
 
 def stable_at_risk(k: int, n: int, risk: float, confidence: float = 0.95) -> bool:
-    """Stable: the one-sided lower bound (``lower_bound``) of the certified rate ``k / n`` clears ``1 − risk``."""
+    """The one-sided lower bound (``lower_bound``) of the rate ``k / n`` clears ``1 − risk``."""
     return n > 0 and lower_bound(k, n, confidence) >= 1.0 - risk
 
 
@@ -176,98 +248,14 @@ def episodes_for_risk(risk: float, confidence: float = 0.95) -> int:
 
 def rate(k: int, n: int, confidence: float = 0.95) -> dict[str, Any]:
     """``{"k", "n", "rate", "interval", "lower_bound"}`` of ``k`` of ``n``: the two-sided 95 % interval and the
-    one-sided 95 % lower bound the verdict reads (rate ``None`` for ``n = 0``)."""
+    one-sided 95 % lower bound (rate ``None`` for ``n = 0``)."""
     return {"k": int(k), "n": int(n), "rate": (k / n) if n else None,
             "interval": list(clopper_pearson(k, n, confidence)), "lower_bound": lower_bound(k, n, confidence)}
 
 
-# -- the identified local model -----------------------------------------------------------------------------------
-def local_spectral_radius(angle: np.ndarray, velocity: np.ndarray, lag: int = 2, max_angle_deg: float = 30.0,
-                          min_samples: int = 20, ridge: float = 1e-6) -> np.ndarray:
-    """Per trace ``(..., L)`` of the true state, the spectral radius of the ARX model fitted by least squares to the
-    transitions whose states (the current one, its ``lag - 1`` predecessors and the next) are all within
-    ``max_angle_deg`` of upright; ``inf`` where fewer than ``min_samples`` such transitions exist (no evidence of
-    contraction) or a state is non-finite."""
-    angle, velocity = np.asarray(angle, np.float64), np.asarray(velocity, np.float64)
-    shape = angle.shape[:-1]
-    a2, v2 = angle.reshape(-1, angle.shape[-1]), velocity.reshape(-1, velocity.shape[-1])
-    out = np.full(a2.shape[0], np.inf)
-    near_limit = math.radians(max_angle_deg)
-    for i in range(a2.shape[0]):
-        x = np.stack([a2[i], v2[i]], axis=-1)  # (L, 2)
-        if not np.all(np.isfinite(x)):
-            continue
-        near = np.abs(a2[i]) <= near_limit
-        length = x.shape[0]
-        rows = [t for t in range(lag - 1, length - 1) if near[t - lag + 1:t + 2].all()]
-        if len(rows) < min_samples:
-            continue
-        rows = np.asarray(rows)
-        regressors = np.concatenate([x[rows - j] for j in range(lag)] + [np.ones((rows.size, 1))], axis=1)
-        target = x[rows + 1]
-        scale = np.maximum(np.abs(regressors).max(axis=0), 1e-12)
-        r = regressors / scale
-        gram = r.T @ r + ridge * rows.size * np.eye(r.shape[1])
-        coef = np.linalg.solve(gram, r.T @ target) / scale[:, None]  # (2·lag + 1, 2)
-        blocks = coef[:-1].T  # (2, 2·lag): [A_1 | A_2 | ...]
-        companion = np.zeros((2 * lag, 2 * lag))
-        companion[:2] = blocks
-        companion[2:, :-2] = np.eye(2 * (lag - 1))
-        out[i] = float(np.max(np.abs(np.linalg.eigvals(companion))))
-    return out.reshape(shape)
-
-
 # -- per-episode verdict ------------------------------------------------------------------------------------------
-def episode_verdict(v, angle, velocity, reward, invalid, criteria: StabilityCriteria, config: VerdictConfig,
-                    task_steps: int, finite_params=True) -> dict[str, np.ndarray]:
-    """Per-episode verdict of verdict traces: ``v``, ``angle``, ``velocity`` ``(..., L+1)`` and ``reward``,
-    ``invalid`` (the env refused a non-finite action) ``(..., L)``, ``L = config.length(task_steps)``;
-    ``finite_params``: per controller (broadcast over the episode axis, the last of the leading ones).
-
-    Returns numpy arrays ``(...)``: ``certified`` (the verdict), ``settled`` (the physical truth), and their parts
-    (``v_held``, ``v_recovered``, ``contracts``, ``contraction``, ``angle_held``, ``angle_recovered``, ``earns``,
-    ``finite``, ``return``, ``max_rise``, ``violations``, ``settle_step``; ``local_radius``, reported only)."""
-    v, angle, velocity = (np.asarray(a, np.float32) for a in (v, angle, velocity))
-    reward, invalid = np.asarray(reward, np.float32), np.asarray(invalid)
-    length = config.length(task_steps)
-    if v.shape[-1] != length + 1 or reward.shape[-1] != length:
-        raise ValueError(f"verdict traces need {length + 1} states and {length} rewards, got {v.shape[-1]} and "
-                         f"{reward.shape[-1]}")
-    kick = config.kick_step(task_steps)
-    held = {k: np.asarray(x) for k, x in
-            episode_metrics(v[..., :kick + 1], dataclasses.replace(criteria, hold=config.hold_steps)).items()}
-    v_recovered = np.all(v[..., -criteria.hold:] <= criteria.band, axis=-1)
-    up = np.abs(angle) < math.radians(UPRIGHT_DEG)
-    angle_held = _held_from(up[..., :kick + 1], task_steps)
-    angle_recovered = np.all(up[..., -criteria.hold:], axis=-1)
-    radius = local_spectral_radius(angle[..., kick + 1:], velocity[..., kick + 1:], config.local_lag,
-                                   config.local_max_angle_deg, config.local_min_samples)
-    pushed = np.abs(angle[..., kick + 1:kick + 1 + config.contraction_window]).max(axis=-1)
-    left = np.abs(angle[..., -criteria.hold:]).max(axis=-1)
-    contraction = left / np.maximum(pushed, math.radians(1.0))
-    contracts = np.nan_to_num(contraction, nan=np.inf) <= config.max_contraction
-    finite = (np.all(np.isfinite(v), axis=-1) & np.all(np.isfinite(angle), axis=-1) & ~np.any(invalid, axis=-1)
-              & np.broadcast_to(np.asarray(finite_params, bool)[..., None], v.shape[:-1]))
-    task_return = reward[..., :task_steps].sum(axis=-1)
-    earns = task_return > 0
-    certified = finite & earns & held["stable"].astype(bool) & v_recovered & contracts
-    return {
-        "certified": certified,
-        "settled": angle_held & angle_recovered,
-        "v_held": held["stable"].astype(bool),
-        "v_recovered": v_recovered,
-        "contracts": contracts,
-        "contraction": contraction,
-        "angle_held": angle_held,
-        "angle_recovered": angle_recovered,
-        "local_radius": radius,
-        "earns": earns,
-        "finite": finite,
-        "return": task_return,
-        "max_rise": held["max_rise"],
-        "violations": held["violations"],
-        "settle_step": held["settle_step"],
-    }
+def _upright(angle: np.ndarray) -> np.ndarray:
+    return np.abs(np.nan_to_num(angle, nan=np.pi)) < math.radians(UPRIGHT_DEG)
 
 
 def _held_from(mask: np.ndarray, by: int) -> np.ndarray:
@@ -276,54 +264,163 @@ def _held_from(mask: np.ndarray, by: int) -> np.ndarray:
     return tail[..., : by + 1].any(axis=-1)
 
 
+def hold_statistics(angle: np.ndarray, velocity: np.ndarray, window: int) -> dict[str, np.ndarray]:
+    """Over the last ``window`` steps of trunk traces ``(..., Lt+1)``: RMS of θ, |mean θ| and the largest |θ|
+    (degrees), the largest |θ̇| (rad/s); NaN states give ``inf``."""
+    a, w = np.asarray(angle, np.float64)[..., -window:], np.asarray(velocity, np.float64)[..., -window:]
+    bad = ~(np.all(np.isfinite(a), axis=-1) & np.all(np.isfinite(w), axis=-1))
+    rms = np.degrees(np.sqrt(np.mean(np.nan_to_num(a) ** 2, axis=-1)))
+    offset = np.degrees(np.abs(np.mean(np.nan_to_num(a), axis=-1)))
+    largest = np.degrees(np.max(np.abs(np.nan_to_num(a)), axis=-1))
+    speed = np.max(np.abs(np.nan_to_num(w)), axis=-1)
+    return {k: np.where(bad, np.inf, x) for k, x in (("rms_deg", rms), ("offset_deg", offset), ("max_deg", largest),
+                                                     ("speed", speed))}
+
+
+def hold_floor(angle: np.ndarray, window: int) -> np.ndarray:
+    """The loop's own unpushed level: the largest |θ| over the last ``window`` steps of trunk traces ``(..., Lt+1)``."""
+    return np.max(np.abs(np.nan_to_num(np.asarray(angle, np.float64)[..., -window:], nan=np.pi)), axis=-1)
+
+
+def decay_ratio(branch_angle: np.ndarray, floor: np.ndarray, window: int) -> np.ndarray:
+    """How much of a push is left at the end of a branch, over the loop's own unpushed level ``floor`` (per episode,
+    ``hold_floor``): the excess of the largest |θ| over the last ``window`` steps above the floor, relative to the
+    excess over steps 1 … ``window`` (the push's own excursion; at least 0.5°). 0 for a loop back at its level;
+    ``inf`` for non-finite traces. The loop's own jitter bounds what it can resolve (the floor is one episode's)."""
+    a = np.abs(np.asarray(branch_angle, np.float64))
+    f = np.asarray(floor, np.float64).reshape(np.shape(floor) + (1,) * (a.ndim - 1 - np.ndim(floor)))
+    first = np.maximum(np.max(a[..., 1:window + 1], axis=-1) - f, math.radians(0.5))
+    ratio = np.maximum(np.max(a[..., -window:], axis=-1) - f, 0.0) / first
+    return np.where(np.all(np.isfinite(a), axis=-1), ratio, np.inf)
+
+
+def push_peak_deg(branch_angle: np.ndarray) -> np.ndarray:
+    """The largest |θ| (degrees) of branch traces ``(..., Lb+1)`` after the push; ``inf`` for non-finite traces."""
+    a = np.abs(np.asarray(branch_angle, np.float64)[..., 1:])
+    return np.where(np.all(np.isfinite(a), axis=-1), np.degrees(a.max(axis=-1)), np.inf)
+
+
+def episode_verdict(trace: dict[str, np.ndarray], criteria: StabilityCriteria, physical: PhysicalCriteria,
+                    config: VerdictConfig, task_steps: int, finite_params=True) -> dict[str, np.ndarray]:
+    """Per-episode verdict of verdict traces (``closed_loop.VerdictTrace``'s fields, numpy, leading shape ``(...,)``
+    the episodes; branches in ``VerdictConfig.branch_kicks`` order); ``finite_params``: per controller (broadcast over
+    the episode axis, the last of the leading ones).
+
+    Returns numpy arrays ``(...)``: ``physical``, ``lyapunov`` and ``gate`` (the ``criterion``'s pass), each part's
+    tests (``PHYSICAL_TESTS``, ``LYAPUNOV_TESTS``), what they measured (``rms_deg``, ``offset_deg``, ``speed``,
+    ``peak_deg`` and ``decay`` — the worse of the two pushes —, ``contraction``, ``max_rise``, ``violations``, ``settle_step``,
+    ``return``)."""
+    v, angle, velocity = (np.asarray(trace[k], np.float32) for k in ("v", "angle", "velocity"))
+    reward, invalid = np.asarray(trace["reward"], np.float32), np.asarray(trace["invalid"])
+    bv, ba, bw = (np.asarray(trace[k], np.float32) for k in ("branch_v", "branch_angle", "branch_velocity"))
+    b_invalid = np.asarray(trace["branch_invalid"])
+    trunk = config.trunk_length(task_steps)
+    if v.shape[-1] != trunk + 1 or reward.shape[-1] != trunk:
+        raise ValueError(f"verdict trunks need {trunk + 1} states and {trunk} rewards, got {v.shape[-1]} and "
+                         f"{reward.shape[-1]}")
+    if ba.shape[-2:] != (3, config.branch_steps + 1):
+        raise ValueError(f"verdict episodes need 3 branches of {config.branch_steps + 1} states, got "
+                         f"{ba.shape[-2:]}")
+    finite = (np.all(np.isfinite(v), -1) & np.all(np.isfinite(angle), -1) & np.all(np.isfinite(velocity), -1)
+              & ~np.any(invalid, -1) & np.all(np.isfinite(bv), (-2, -1)) & np.all(np.isfinite(ba), (-2, -1))
+              & np.all(np.isfinite(bw), (-2, -1)) & ~np.any(b_invalid, (-2, -1))
+              & np.broadcast_to(np.asarray(finite_params, bool)[..., None], v.shape[:-1]))
+    task_return = reward[..., :task_steps].sum(axis=-1)
+    earns = task_return > 0
+
+    # physical
+    converges = _held_from(_upright(angle), task_steps)
+    stats = hold_statistics(angle, velocity, config.hold_window)
+    still = ((stats["rms_deg"] <= physical.rms_deg) & (stats["offset_deg"] <= physical.offset_deg)
+             & (stats["max_deg"] <= physical.max_deg) & (stats["speed"] <= physical.speed))
+    local_a = ba[..., list(LOCAL_BRANCHES), :]
+    decay = decay_ratio(local_a, hold_floor(angle, config.hold_window), config.decay_window).max(axis=-1)
+    peak = push_peak_deg(local_a).max(axis=-1)
+    local = ((peak <= physical.peak_deg) & (decay <= physical.decay)
+             & np.all(_upright(local_a[..., -criteria.hold:]), axis=(-2, -1)))
+    kicked = ba[..., KICK_BRANCH, :]
+    pushed = np.abs(kicked[..., 1:1 + config.contraction_window]).max(axis=-1)
+    left = np.abs(kicked[..., -criteria.hold:]).max(axis=-1)
+    contraction = np.nan_to_num(left / np.maximum(pushed, math.radians(1.0)), nan=np.inf)
+    returns = np.all(_upright(kicked[..., -criteria.hold:]), axis=-1) & (contraction <= config.max_contraction)
+    physical_ok = finite & earns & converges & still & local & returns
+
+    # lyapunov
+    held = {k: np.asarray(x) for k, x in
+            episode_metrics(v, dataclasses.replace(criteria, hold=config.hold_steps)).items()}
+    v_held = held["stable"].astype(bool)
+    held_mean = np.nan_to_num(v[..., -config.hold_window:].mean(axis=-1), nan=np.inf)
+    v_level = held_mean <= criteria.level
+    v_branches = np.all(np.nan_to_num(bv[..., -criteria.hold:], nan=np.inf) <= criteria.band, axis=(-2, -1))
+    lyapunov_ok = finite & earns & v_held & v_level & v_branches
+
+    gate = {"both": physical_ok & lyapunov_ok, "physical": physical_ok, "lyapunov": lyapunov_ok}[config.criterion]
+    return {
+        "gate": gate, "physical": physical_ok, "lyapunov": lyapunov_ok,
+        "finite": finite, "earns": earns, "converges": converges, "still": still, "local": local,
+        "returns": returns, "v_held": v_held, "v_level": v_level, "v_branches": v_branches,
+        "held_mean_v": held_mean,
+        **stats, "peak_deg": peak, "decay": decay, "contraction": contraction,
+        "max_rise": held["max_rise"], "violations": held["violations"], "settle_step": held["settle_step"],
+        "return": task_return,
+    }
+
+
 def summary(per_episode: dict[str, np.ndarray], confidence: float = 0.95, on: np.ndarray | None = None
             ) -> dict[str, Any]:
-    """One controller's episodes (1-D arrays): counts, rates and their intervals; ``on`` restricts the certified
-    rate to those episodes (the starts where the dense loop is certified), reported as ``certified_on``."""
+    """One controller's episodes (1-D arrays): each part's and the gate's count, rate and interval, the episodes
+    V rejects although the physical part passes (``v_rejects_physical``), which tests failed, the mean return; ``on``
+    restricts the rates to those episodes (the starts where the dense loop passes the gate) as ``*_on``."""
     m = per_episode
-    n = int(np.size(m["certified"]))
+    n = int(np.size(m["gate"]))
+    phys, lyap = np.asarray(m["physical"], bool), np.asarray(m["lyapunov"], bool)
     out = {
         "episodes": n,
-        "certified": rate(int(np.sum(m["certified"])), n, confidence),
-        "settled": rate(int(np.sum(m["settled"])), n, confidence),
+        **{part: rate(int(np.sum(m[part])), n, confidence) for part in ("gate",) + PARTS},
+        "v_rejects_physical": rate(int(np.sum(phys & ~lyap)), int(phys.sum()), confidence),
         "return_mean": float(np.mean(m["return"])) if n else None,
-        "local_radius_median": _finite_median(m["local_radius"]),
-        "failed_parts": {k: int(np.sum(~np.asarray(m[k], bool))) for k in VERDICT_PARTS},
+        "failed_tests": {"physical": {t: int(np.sum(~np.asarray(m[t], bool))) for t in PHYSICAL_TESTS},
+                         "lyapunov": {t: int(np.sum(~np.asarray(m[t], bool))) for t in LYAPUNOV_TESTS}},
     }
     if on is not None:
         on = np.asarray(on, bool)
-        out["certified_on"] = rate(int(np.sum(np.asarray(m["certified"], bool) & on)), int(on.sum()), confidence)
+        for part in ("gate",) + PARTS:
+            out[f"{part}_on"] = rate(int(np.sum(np.asarray(m[part], bool) & on)), int(on.sum()), confidence)
     return out
 
 
-def _finite_median(x) -> float | None:
-    x = np.asarray(x, np.float64).ravel()
-    x = x[np.isfinite(x)]
-    return float(np.median(x)) if x.size else None
-
-
 # -- the disturbance margin ---------------------------------------------------------------------------------------
-def margin_kicks(config: VerdictConfig) -> np.ndarray:
-    """The signed kick of each margin episode: every kick, both signs, ``margin_starts`` times: ``(n,)``."""
+def margin_branch_kicks(config: VerdictConfig) -> np.ndarray:
+    """The pushes of a margin episode's branches: every size of ``margin_kicks``, + then −: ``(2·sizes,)``."""
     k = np.asarray(config.margin_kicks, np.float32)
-    return np.tile(np.concatenate([k, -k]), config.margin_starts)
+    return np.concatenate([k, -k])
 
 
-def margin(kicks: np.ndarray, angle: np.ndarray, criteria_hold: int, finite=True, fall_deg: float = 90.0
-           ) -> dict[str, Any]:
-    """The largest kick from which this and every smaller kick recovered (``0.0`` if the smallest failed), from
-    margin traces ``angle`` ``(n, L+1)`` of the signed ``kicks`` ``(n,)``; plus the recovered fraction per size.
-    Recovered: back within 8° for the last ``criteria_hold`` steps *without falling* (never beyond ``fall_deg`` from
-    upright) — a pole knocked over and swung up again has lost its balance, whatever it does next."""
-    kicks, angle = np.asarray(kicks, np.float64), np.asarray(angle, np.float64)
-    up = np.abs(angle[..., -criteria_hold:]) < math.radians(UPRIGHT_DEG)
-    stood = np.all(np.abs(np.nan_to_num(angle, nan=np.pi)) <= math.radians(fall_deg), axis=-1)
-    recovered = np.all(up, axis=-1) & stood & np.all(np.isfinite(angle), axis=-1) & np.asarray(finite, bool)
+def margin(kicks: np.ndarray, branch_angle: np.ndarray, criteria_hold: int, finite=True,
+           confidence: float = 0.95) -> dict[str, Any]:
+    """The largest push from which this and every smaller one recovered in every episode (``0.0`` if the smallest
+    failed), from margin branches ``branch_angle`` ``(n, B, Lb+1)`` pushed by ``kicks`` ``(B,)``; plus each size's
+    recovered count, rate and interval. Recovered: back within 8° for the last ``criteria_hold`` steps *without
+    falling* (never beyond 90° from upright): a pole knocked over and swung up again has lost its balance."""
+    kicks, a = np.asarray(kicks, np.float64), np.asarray(branch_angle, np.float64)
+    stood = np.all(np.abs(np.nan_to_num(a, nan=np.pi)) <= math.radians(FALL_DEG), axis=-1)
+    recovered = np.all(_upright(a[..., -criteria_hold:]), axis=-1) & stood \
+        & np.asarray(finite, bool).reshape(-1, *([1] * (a.ndim - 2)))
     sizes = np.unique(np.round(np.abs(kicks), 6))
-    by_size = {float(s): float(recovered[np.isclose(np.abs(kicks), s)].mean()) for s in sizes}
+    by_size = {}
+    for s in sizes:
+        hit = recovered[:, np.isclose(np.abs(kicks), s)]
+        by_size[f"{s:g}"] = rate(int(hit.sum()), int(hit.size), confidence)
     held = 0.0
     for s in sizes:
-        if by_size[float(s)] < 1.0:
+        r = by_size[f"{s:g}"]
+        if r["k"] < r["n"]:
             break
         held = float(s)
-    return {"kick": held, "recovered_by_kick": {f"{s:g}": r for s, r in by_size.items()}}
+    return {"kick": held, "episodes_per_size": int(recovered.shape[0] * 2),
+            "recovered_by_kick": {s: r["rate"] for s, r in by_size.items()}, "by_kick": by_size}
+
+
+def margin_kept(pruned: dict[str, Any], dense: dict[str, Any], tolerance: float) -> bool:
+    """The pruned loop's margin is within ``tolerance`` rad/s of the dense loop's."""
+    return pruned["kick"] >= dense["kick"] - tolerance - 1e-9

@@ -51,22 +51,52 @@ class TraceCache:
         self.hits = 0
         self.misses = 0
 
-    def get(self, key: str, compute: Callable[[], dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    def get(self, key: str, compute: Callable[[], dict[str, np.ndarray]], fields: tuple[str, ...] | None = None
+            ) -> dict[str, np.ndarray]:
         """The stored arrays of ``key``, or ``compute()``'s, stored before they are returned. An unreadable file
-        (a disk that failed mid-write elsewhere) is computed again."""
+        (a disk that failed mid-write elsewhere) or one that lacks any of ``fields`` is computed again."""
         path = self.root / f"{key}.npz"
         if path.is_file():
             try:
-                with np.load(path) as f:
+                with np.load(path, allow_pickle=False) as f:
                     out = {k: f[k] for k in f.files}
-                self.hits += 1
-                return out
+                if fields is None or set(fields) <= set(out):
+                    self.hits += 1
+                    return out
             except (OSError, ValueError, zipfile.BadZipFile, EOFError):
                 pass
         out = {k: np.asarray(v) for k, v in compute().items()}
         atomic_savez(path, **out)
         self.misses += 1
         return out
+
+    def check(self, fields: tuple[str, ...], consistent: Callable[[dict[str, np.ndarray]], str | None] | None = None
+              ) -> int:
+        """Before any work: the folder, if there, is a folder, and every stored batch in it reads back with each of
+        ``fields`` and, with ``consistent`` (``arrays -> None`` or what is wrong), consistent arrays. ``ValueError``
+        naming the file otherwise (a run writes its batches atomically, so an unreadable one was damaged outside
+        it: refused here, where ``get`` would run it again); returns the number of batches."""
+        if not self.root.exists():
+            return 0
+        if not self.root.is_dir():
+            raise ValueError(f"the verdict cache {str(self.root)!r} is not a folder")
+        count = 0
+        for path in sorted(self.root.glob("*.npz")):
+            try:
+                with np.load(path, allow_pickle=False) as f:
+                    arrays = {k: f[k] for k in f.files}
+            except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+                raise ValueError(f"the verdict batch {str(path)!r} is corrupt: unreadable ({type(e).__name__}: {e})"
+                                 ) from None
+            missing = [k for k in fields if k not in arrays]
+            if missing:
+                raise ValueError(f"the verdict batch {str(path)!r} is corrupt: it lacks {missing} (holds "
+                                 f"{sorted(arrays)[:8]})")
+            problem = None if consistent is None else consistent(arrays)
+            if problem:
+                raise ValueError(f"the verdict batch {str(path)!r} is corrupt: {problem}")
+            count += 1
+        return count
 
     def clear(self) -> None:
         """Remove every stored batch (a fresh run must not read an older run's)."""
@@ -76,13 +106,12 @@ class TraceCache:
             for f in self.root.glob(".*.tmp"):
                 f.unlink()
 
-    def size_bytes(self) -> int:
-        return sum(f.stat().st_size for f in self.root.glob("*.npz")) if self.root.is_dir() else 0
 
 
-def cached(cache: TraceCache | None, key_parts: tuple, compute: Callable[[], dict[str, np.ndarray]]
-           ) -> dict[str, np.ndarray]:
-    """``compute()`` through ``cache`` (``None``: no cache) under ``digest(*key_parts)``."""
+def cached(cache: TraceCache | None, key_parts: tuple, compute: Callable[[], dict[str, np.ndarray]],
+           fields: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+    """``compute()`` through ``cache`` (``None``: no cache) under ``digest(*key_parts)``; a stored batch without
+    every one of ``fields`` is computed again."""
     if cache is None:
         return {k: np.asarray(v) for k, v in compute().items()}
-    return cache.get(digest(*key_parts), compute)
+    return cache.get(digest(*key_parts), compute, fields)

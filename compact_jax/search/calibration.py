@@ -17,6 +17,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+from compact_jax.streams import episode_keys
 from compact_jax.envs.pendulum import PendulumSwingup
 from compact_jax.lyapunov.closed_loop import make_controller, trace_episode
 from compact_jax.pruning import Calibration, GroupSet, calibrate
@@ -26,7 +27,7 @@ from compact_jax.tdmpc.model import TOLD
 from compact_jax.tdmpc.planner import policy_action
 from compact_jax.tdmpc.controller import controller_kind
 
-CALIBRATION_STREAM = 3  # episode-key stream of the calibration episodes (0-2: search, selection, verification)
+CALIBRATION_STREAM = "agent_calibration"  # the calibration episodes' stream (``compact_jax.streams``)
 
 
 @partial(jax.jit, static_argnames=("env", "cfg"))
@@ -52,7 +53,7 @@ def calibration_keys(seed: int, episodes: int) -> jax.Array:
     """The calibration episodes' keys: a stream of their own, disjoint from search, selection and verification."""
     if episodes < 1:
         raise ValueError(f"calibration needs at least one episode, got {episodes}")
-    return jax.random.split(jax.random.fold_in(jax.random.key(seed), CALIBRATION_STREAM), episodes)
+    return episode_keys(seed, CALIBRATION_STREAM, episodes)
 
 
 def calibration_function(cfg: TDMPCConfig, controller: str):

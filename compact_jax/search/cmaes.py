@@ -25,6 +25,7 @@ import numpy as np
 from evosax.algorithms import CMA_ES
 from tqdm.auto import tqdm
 
+from compact_jax.streams import stream_key
 from compact_jax.presets import preset
 from compact_jax.search.evaluate import Evaluator
 from compact_jax.search.objective import Objective
@@ -58,8 +59,9 @@ class SearchConfig:
 
     @preset
     def cpu(cls) -> SearchConfig:
-        """A 2-core CPU budget: 32 controllers × 3 episodes per generation (≈ 10 s with the policy controller)."""
-        return cls()
+        """A 2-core CPU budget: 32 controllers × 3 episodes per generation (≈ 9 s with the policy controller), 12
+        generations (the quick start's: the best feasible sparsity moves < 0.5 % of TOLD after the 10th)."""
+        return cls(generations=12)
 
     @preset
     def gpu(cls) -> SearchConfig:
@@ -126,7 +128,7 @@ def run_cmaes(
     settings = {**_settings(space, objective, config, seed, mean_x), **(extra_settings or {})}
     es = CMA_ES(population_size=config.population, solution=jnp.zeros(space.dim))
     params = es.default_params.replace(std_init=config.std_init)
-    k_init, key = jax.random.split(jax.random.key(seed))
+    k_init, key = jax.random.split(stream_key(seed, "cmaes"))
     ask, tell = jax.jit(es.ask), jax.jit(es.tell)
     directory = Path(checkpoint_dir) if checkpoint_dir is not None else None
     state = SearchState(settings=settings, cma=es.init(k_init, mean_x, params))

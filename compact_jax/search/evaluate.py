@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 from compact_jax.envs.pendulum import PendulumSwingup
 from compact_jax.lyapunov.closed_loop import population_closed_loop_v
-from compact_jax.lyapunov.metrics import StabilityCriteria, stability_metrics
+from compact_jax.lyapunov.metrics import StabilityCriteria, aggregate, stability_metrics
 from compact_jax.lyapunov.model import LyapunovConfig
 from compact_jax.pruning import Compensation, GroupSet, pruned_params, sparsity
 from compact_jax.search.space import SearchSpace
@@ -42,14 +42,19 @@ class EvaluationSetup:
     lyap_cfg: LyapunovConfig
     controller: str = "policy"
     criteria: StabilityCriteria = StabilityCriteria()
+    criterion: str = "both"
 
 
 def _evaluate_population(population, params, v_variables, keys, setup: EvaluationSetup) -> dict:
     trace = population_closed_loop_v(params, population, v_variables, keys, env=setup.env, cfg=setup.cfg,
                                      lyap_cfg=setup.lyap_cfg, controller=setup.controller)
     metrics = stability_metrics(trace.v, trace.angle, trace.reward, setup.criteria)
-    return {"aggregate": metrics["aggregate"], "per_episode": metrics["per_episode"], "v": trace.v,
-            "angle": trace.angle}
+    per = metrics["per_episode"]
+    # the short check asks what the verdict's gate asks: V's criterion, the pole settled by angle, or both
+    settled = per["angle_settled"] & (per["angle_settle_step"] <= trace.angle.shape[-1] - setup.criteria.hold)
+    stable = {"lyapunov": per["stable"], "physical": settled, "both": per["stable"] & settled}[setup.criterion]
+    per = {**per, "v_stable": per["stable"], "stable": stable}
+    return {"aggregate": aggregate(per), "per_episode": per, "v": trace.v, "angle": trace.angle}
 
 
 def _population(c, base, compensation, groups: GroupSet):

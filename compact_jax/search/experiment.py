@@ -1,15 +1,14 @@
-"""What Experiments I and II run (COM-PACT, Sec. "Experiments"): search, select, verify, back off, save.
+"""What Experiments I and II run (COM-PACT, Sec. "Experiments"): search, verify, back off, confirm, save.
 
-``run_experiment`` composes the steps of this package: pick fixed starts on which V certifies the dense loop
-(``problem.certified_starts``), run evosax CMA-ES over the coefficients of the searched groups (``cmaes.run_cmaes``;
-stopped at a time budget it raises ``compact_jax.io.Unfinished``, checkpointed), select among each generation's
-best feasible controllers on fresh starts, dropping one at its first failure (``select.select_candidate``), verify
-the pick beside the dense loop on other fresh starts with the full verdict (``select.verify``), and — when the
-pick fails — try the other survivors, then bisect toward the dense loop (``find_boundary``, ``boundary.back_off``);
-the boundary curve and the disturbance margins around the answer; then compact and save it
-(``compacted.save_pruned_agent``). Every verdict batch after the search is kept in ``OUT/search/verdicts``
-(``search.cache``), so a run killed there and resumed goes on where it stopped. ``experiments.coefficient_search``
-is the CLI around it.
+``run_experiment`` composes the steps of this package: pick fixed starts on which the dense loop passes the search's
+short check (``problem.certified_starts``), run evosax CMA-ES over the coefficients of the searched groups
+(``cmaes.run_cmaes``; stopped at a time budget it raises ``compact_jax.io.Unfinished``, checkpointed), offer each
+generation's best feasible controller best score first (``select.search_candidates``), then verify them in turn with
+the full verdict and a sequential test, back off toward the dense loop when none passes, confirm what is kept on
+fresh starts and measure both parts' boundaries, the margins and the curve (``boundary.find_boundary``); then
+compact and save it (``compacted.save_pruned_agent``). Every verdict batch after the search is kept in
+``OUT/search/verdicts`` (``search.cache``), so a run killed there and resumed goes on where it stopped.
+``experiments.coefficient_search`` is the CLI around it.
 
 ``Settings`` holds what the flags decide; ``Round`` is one round's typed record; the experiment's
 ``results.json`` is assembled once (``experiment_result``).
@@ -26,10 +25,11 @@ import jax
 import numpy as np
 
 from compact_jax.io import Unfinished, display_path
+from compact_jax.lyapunov.closed_loop import TRACE_FIELDS
 from compact_jax.lyapunov.verdict import VerdictConfig
 from compact_jax.pruning import PruningPlan, module_widths, round_kept_units
 from compact_jax.pruning.compensation import DEFAULT_RIDGE, compensation_error
-from compact_jax.search.boundary import CurvePoint, back_off, boundary_curve, with_margins
+from compact_jax.search.boundary import Boundary, find_boundary
 from compact_jax.search.cache import TraceCache
 from compact_jax.search.cmaes import SearchConfig, run_cmaes
 from compact_jax.search.compacted import compacted_agent, save_pruned_agent
@@ -39,14 +39,51 @@ from compact_jax.search.latency import latency_check, with_predicted_latency
 from compact_jax.search.objective import Objective
 from compact_jax.search.planners import agent_planner, planner_config, planner_entry, with_planner
 from compact_jax.search.problem import Problem, certified_starts, with_base
-from compact_jax.search.select import (SELECTION_STREAM, Selection, Verification, search_candidates, search_result,
-                                       select_candidate, verify)
+from compact_jax.search.select import Candidates, search_candidates, search_result
 from compact_jax.search.state import CHECKPOINT_DIR, SearchState
 from compact_jax.tdmpc.controller import controller_kind
 
 CANDIDATE_FACTOR = 4  # candidate starts per certified search episode
 VERDICT_CACHE = "verdicts"  # OUT/search/verdicts: the verdict batches after the search, until results.json is written
-FALLBACKS = 3  # other survivors of the selection tried before the bisection
+
+
+def trace_problem(arrays: dict[str, np.ndarray]) -> str | None:
+    """What is wrong with one stored batch of verdict traces (``select.verdict_batch``: ``VerdictTrace`` fields with
+    leading axes ``(P, K)``), or None: the trunk's ``v``, ``angle``, ``velocity`` ``(P, K, Lt+1)`` and ``reward``,
+    ``invalid`` ``(P, K, Lt)``; the branches' the same with a branch axis before the steps; floats and, for
+    ``invalid``, bools. (Not their finiteness: a controller with non-finite parameters has non-finite traces.)"""
+    shape = {k: tuple(np.shape(arrays[k])) for k in TRACE_FIELDS}
+    trunk, branch = shape["v"], shape["branch_v"]
+    if len(trunk) != 3 or trunk[-1] < 2 or len(branch) != 4 or branch[:2] != trunk[:2] or branch[-1] < 2:
+        return f"v {list(trunk)} and branch_v {list(branch)} are not shaped (P, K, steps + 1) and (P, K, B, steps + 1)"
+    want = {"angle": trunk, "velocity": trunk, "reward": trunk[:-1] + (trunk[-1] - 1,),
+            "invalid": trunk[:-1] + (trunk[-1] - 1,), "branch_angle": branch, "branch_velocity": branch,
+            "branch_reward": branch[:-1] + (branch[-1] - 1,), "branch_invalid": branch[:-1] + (branch[-1] - 1,)}
+    wrong = [f"{k} {list(shape[k])} (not {list(w)})" for k, w in want.items() if shape[k] != w]
+    if wrong:
+        return "mis-shaped " + ", ".join(wrong)
+    dtypes = [k for k in TRACE_FIELDS
+              if not (arrays[k].dtype == np.bool_ if k.endswith("invalid") else np.issubdtype(arrays[k].dtype,
+                                                                                              np.floating))]
+    if dtypes:
+        return f"{dtypes} have the wrong dtype ({[str(arrays[k].dtype) for k in dtypes]})"
+    return None
+
+
+def check_verdict_cache(out: Path, resume: bool) -> None:
+    """Before any work: ``out/search/verdicts`` is a folder if it is there and, with ``resume`` (whose run reads it
+    back), every batch in it holds well-formed verdict traces (``TraceCache.check``, ``trace_problem``);
+    ``ValueError`` naming the file otherwise. (A fresh run clears the batches.)"""
+    cache = TraceCache(Path(out) / "search" / VERDICT_CACHE)
+    if not resume:
+        if cache.root.exists() and not cache.root.is_dir():
+            raise ValueError(f"the verdict cache {str(cache.root)!r} is not a folder; remove it or use another --out")
+        return
+    try:
+        cache.check(TRACE_FIELDS, trace_problem)
+    except ValueError as e:
+        raise ValueError(f"--resume: {e}; remove it (its batches are run again) or start again with another --out"
+                         ) from None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,8 +98,6 @@ class Settings:
     compensation: str = "lstsq"
     ridge: float = DEFAULT_RIDGE
     calibration_episodes: int = 32
-    select_episodes: int = 30
-    verify_episodes: int = 100
     curve_episodes: int = 20
     back_off_resolution: float = 0.01
     verdict: VerdictConfig = VerdictConfig()
@@ -93,27 +128,20 @@ class Settings:
 
 @dataclasses.dataclass(frozen=True)
 class Round:
-    """One round: the search, its selection, the pick's verification (``verifier``: the problem that verified it),
-    and, with fine-tuning, the fine-tuned controller and its verification (``after``)."""
+    """One round: the search, the candidates it offers (best first), the problem that verifies them
+    (``verifier``: with the verification planner) and, with fine-tuning, the fine-tuned first candidate."""
 
     search: SearchState
-    selection: Selection
-    verification: Verification
+    candidates: Candidates
     verifier: Problem
     finetuned: Finetuned | None = None
-    after: Verification | None = None
 
     def summary(self, problem: Problem) -> dict[str, Any]:
-        """The round in ``results.json``: what it selected and its verification before / after fine-tuning."""
-
-        def numbers(v):
-            return None if v is None else {"stable": v.stable, "pruned_stable_on_certified":
-                                           v.pruned_stable_on_certified, "return_mean": v.pruned["return_mean"],
-                                           "dense_return_mean": v.dense["return_mean"]}
-
-        return {"sparsity": self.selection.sparsity, "found": self.selection.found,
-                "coefficients": {g.name: float(self.selection.coefficients[i]) for i, g in enumerate(problem.groups)},
-                "before": numbers(self.verification), "after": numbers(self.after)}
+        """The round in ``results.json``: its best candidate."""
+        c = self.candidates.coefficients[0]
+        return {"sparsity": float(self.candidates.sparsity[0]), "found": self.candidates.any_feasible,
+                "coefficients": {g.name: float(c[i]) for i, g in enumerate(problem.groups)},
+                "finetuned": self.finetuned is not None}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,7 +151,7 @@ class Experiment:
     result: dict[str, Any]
     search: SearchState
     objective: Objective
-    verification: Verification
+    boundary: Boundary
     out: Path
 
 
@@ -183,9 +211,9 @@ def consumer_errors(problem: Problem, c) -> dict | None:
 
 def search_round(s: Settings, problem: Problem, objective: Objective, config: SearchConfig, keys, c0, here: Path,
                  index: int, latency=None) -> Round:
-    """One round: search (resumed from ``here/search`` if asked and there), select, verify (with the verification
-    planner under a planning controller); with fine-tuning, fine-tune the pick (checkpointed in ``here/finetune``)
-    and verify it again. Raises ``Unfinished`` when the time budget (from ``s.started``) stops the search."""
+    """One round: search (resumed from ``here/search`` if asked and there) and the candidates it offers; with
+    fine-tuning, the first candidate fine-tuned (checkpointed in ``here/finetune``). Raises ``Unfinished`` when the
+    time budget (from ``s.started``) stops the search."""
     evaluate = make_evaluator(problem.params, problem.v_variables, keys, problem.setup, problem.compensation,
                               problem.base)
     if latency is not None:
@@ -195,7 +223,8 @@ def search_round(s: Settings, problem: Problem, objective: Objective, config: Se
         evaluate = deployed(evaluate, round_to)
     resume = s.resume and (here / "search" / CHECKPOINT_DIR).is_dir()
     # The controller and its planner settings belong to the search: a resumed search must judge as it began.
-    settings = {"pruning": s.pruning(index), "searched_with": planner_entry(problem, s.planner)}
+    settings = {"pruning": s.pruning(index), "searched_with": planner_entry(problem, s.planner),
+                "verdict": s.verdict.to_dict()}
     search = run_cmaes(evaluate, problem.space, objective, config, s.seed, c0, checkpoint_dir=here / "search",
                        resume=resume, progress=s.progress, extra_settings=settings, time_budget=s.time_budget,
                        started=s.started)
@@ -205,189 +234,171 @@ def search_round(s: Settings, problem: Problem, objective: Objective, config: Se
                          f"(checkpointed in {display_path(here / 'search')}); continue with the same command and "
                          "--resume", {"complete": False, "generations_done": done, "generations": config.generations,
                                       "generation_wall_s": [r.wall_s for r in search.rows]})
+    candidates = search_candidates(problem, objective, search, s.round_kept if s.round_kept > 1 else None,
+                                   tuple(s.round_groups))
     verifier = verification_problem(s, problem)
-    candidates = search_candidates(problem, search, s.round_kept if s.round_kept > 1 else None, tuple(s.round_groups))
-    selection = select_candidate(problem, objective, candidates, s.seed, s.select_episodes, s.verdict)
-    verification = verify(verifier, selection.coefficients, s.seed, s.verify_episodes, verdict=s.verdict)
     if s.finetune is None:
-        return Round(search, selection, verification, verifier)
-    tuned = finetune_pruned(problem, selection.coefficients, s.finetune, s.seed, here / "finetune", resume=s.resume,
-                            progress=s.progress, settings=settings)
-    after = verify(verifier, selection.coefficients, s.seed, s.verify_episodes, controller=tuned.expanded,
-                   verdict=s.verdict)
-    return Round(search, selection, verification, verifier, tuned, after)
-
-
-def find_boundary(s: Settings, problem: Problem, selection: Selection, verified: Verification,
-                  allow_back_off: bool = True) -> dict[str, Any]:
-    """The verified controller and the curve around it. ``verified``: the pick's verification (a fine-tuned pick is
-    not backed off: ``allow_back_off`` False). If the pick failed: the other candidates that passed selection, best
-    score first (up to ``FALLBACKS``, each on fresh starts), then the bisection toward the dense loop
-    (``boundary.back_off``); the grid of the segment to the pick (``boundary.boundary_curve``) and every point's
-    disturbance margin."""
-    verdict, round_to = s.verdict, rounder(s, problem)
-    c_pick = selection.coefficients
-    chosen, backed_off, fallbacks, probes, candidate = None, False, [], [], selection.pick
-    pick = CurvePoint(1.0, c_pick, selection.sparsity, verified, "pick")
-    if not verified.stable and allow_back_off:
-        order = [i for i in np.argsort(selection.score) if selection.ok[i] and i != selection.pick]  # best first
-        for n, i in enumerate(order[:FALLBACKS]):
-            c_i = selection.candidates.coefficients[i]
-            v_i = verify(problem, c_i, s.seed, s.verify_episodes, verdict=verdict, stream=SELECTION_STREAM + 100 + n)
-            fallbacks.append({"sparsity": float(selection.candidates.sparsity[i]), "stable": v_i.stable,
-                              "episodes": v_i.episodes, "certified_rate": v_i.pruned_stable_on_certified})
-            if v_i.stable:
-                chosen = CurvePoint(1.0, c_i, float(selection.candidates.sparsity[i]), v_i, "fallback")
-                candidate = int(i)
-                break
-        if chosen is None:
-            chosen, probes = back_off(problem, c_pick, s.seed, s.verify_episodes, verdict, round_to,
-                                      s.back_off_resolution)
-            candidate = None
-        backed_off = True
-    else:
-        chosen = pick
-    grid = boundary_curve(problem, c_pick, s.seed, s.curve_episodes, verdict, round_to)
-    points = grid + [pick] + probes + ([chosen] if chosen is not None and chosen.kind == "fallback" else [])
-    dense_margin, points = with_margins(problem, points, s.seed, verdict)
-    if chosen is not None:
-        chosen = next(p for p in points if p.kind == chosen.kind and p.alpha == chosen.alpha
-                      and p.sparsity == chosen.sparsity)
-    if chosen is None:  # nothing passed: the dense loop is the answer (its own verification, the pick's dense rows)
-        zero = np.zeros_like(np.asarray(c_pick, np.float32))
-        chosen = CurvePoint(0.0, zero, 0.0, pick.verification.of_dense(), "dense")
-    dense_v = pick.verification.dense
-    dense_row = {"alpha": 0.0, "sparsity": 0.0, "kind": "dense", "episodes": dense_v["episodes"],
-                 "certified_rate": dense_v["certified"]["rate"], "certified_interval": dense_v["certified"]["interval"],
-                 "settled_rate": dense_v["settled"]["rate"], "return_mean": dense_v["return_mean"],
-                 "dense_return_mean": dense_v["return_mean"], "stable": True, "stopped_early": False,
-                 "margin": dense_margin}
-    curve = sorted([dense_row] + [p.to_dict() for p in points], key=lambda r: (r["alpha"], r["kind"]))
-    verification = chosen.verification if chosen.verification.margin is not None else \
-        chosen.verification.with_margin({"dense": dense_margin, "pruned": dense_margin})
-    return {"coefficients": np.asarray(chosen.coefficients, np.float32), "verification": verification,
-            "max_stable_sparsity": chosen.sparsity if verification.stable or chosen.kind == "dense" else None,
-            "backed_off": backed_off, "fallbacks": fallbacks, "curve": curve, "kind": chosen.kind,
-            "candidate": candidate if chosen.kind in ("pick", "fallback") else None}
+        return Round(search, candidates, verifier)
+    tuned = finetune_pruned(problem, candidates.coefficients[0], s.finetune, s.seed, here / "finetune",
+                            resume=s.resume, progress=s.progress, settings=settings)
+    return Round(search, candidates, verifier, tuned)
 
 
 def run_experiment(s: Settings, config: SearchConfig, problem: Problem, objective: Objective, c0, name: str,
-                   out: Path, latency=None) -> Experiment:
-    """Search, select, verify (fine-tune and verify again), for ``s.rounds`` rounds, back off if the pick fails,
-    and save the pruned agent into ``out/pruned_model``; nothing else is written. ``c0``: CMA's start on the
-    searched groups in the first round; a later round starts where the previous one ended, on its fine-tuned
-    controller. ``latency``: the latency model of a budget (``s.latency_budget_ms``), or None."""
+                   out: Path, latency=None, say=None) -> Experiment:
+    """Search (fine-tune), for ``s.rounds`` rounds, then verify, back off, confirm (``boundary.find_boundary``) and
+    save the pruned agent into ``out/pruned_model``; nothing else is written. ``c0``: CMA's start on the searched
+    groups in the first round; a later round starts where the previous one ended, on its fine-tuned controller.
+    ``latency``: the latency model of a budget (``s.latency_budget_ms``), or None. ``say(text)``: names each phase
+    after the search (progress)."""
     t_start = time.perf_counter()
     objective = objective.with_latency_budget(s.latency_budget_ms)
     cache = TraceCache(out / "search" / VERDICT_CACHE)
     if not s.resume:
         cache.clear()  # a fresh run reads nothing of an older one
     problem = dataclasses.replace(problem, trace_cache=cache)
-    keys, certification = certified_starts(problem, s.seed, 0, config.episodes, CANDIDATE_FACTOR * config.episodes)
+    keys, certification = certified_starts(problem, s.seed, "search", config.episodes, CANDIDATE_FACTOR * config.episodes)
     rounds: list[Round] = []
     for r in range(s.rounds):
         rounds.append(search_round(s, problem, objective, config, keys, c0, out if r == 0 else out / f"round_{r + 1}",
                                    r, latency))
         if r + 1 < s.rounds:
-            c = rounds[-1].selection.coefficients
+            c = rounds[-1].candidates.coefficients[0]
             problem = with_base(problem, rounds[-1].finetuned.expanded, c, s.importance, s.compensation, s.ridge,
                                 s.calibration_episodes, s.seed)
             c0 = np.minimum(c[list(problem.space.searched)], problem.space.max_coefficient)
     last = rounds[-1]
-    final = last.verification if last.after is None else last.after
-    boundary = find_boundary(s, last.verifier, last.selection, final, allow_back_off=last.finetuned is None)
-    c, final = boundary["coefficients"], boundary["verification"]
-    model_dir, widths = save_model(out / "pruned_model", last.verifier, c, last.finetuned)
+    verifier = dataclasses.replace(last.verifier, trace_cache=cache)
+    boundary = find_boundary(verifier, last.candidates, s.seed, s.verdict, curve_episodes=s.curve_episodes,
+                             resolution=s.back_off_resolution, rounder=rounder(s, problem),
+                             tuned=None if last.finetuned is None else last.finetuned.expanded, progress=say)
+    tuned = last.finetuned if boundary.kind == "pick" else None
+    model_dir, widths = save_model(out / "pruned_model", verifier, boundary.coefficients, tuned)
     result = experiment_result(s, config, problem, objective, name, rounds, boundary, certification, model_dir, widths,
                                latency)
     result["wall_s"] = round(time.perf_counter() - t_start, 1)
     if cache.hits:
         print(f"resumed: {cache.hits} finished verdict batches read back from {display_path(cache.root)}, "
               f"{cache.misses} run")
-    return Experiment(result, last.search, objective, final, out)
+    return Experiment(result, last.search, objective, boundary, out)
 
 
 def experiment_result(s: Settings, config: SearchConfig, problem: Problem, objective: Objective, name: str,
-                      rounds: list[Round], boundary: dict, certification, model_dir: Path, widths: dict, latency
+                      rounds: list[Round], boundary: Boundary, certification, model_dir: Path, widths: dict, latency
                       ) -> dict[str, Any]:
     """``results.json`` of a finished experiment (``search_result``'s numbers plus the verdict's and the run's)."""
     last = rounds[-1]
-    c, final, tuned = boundary["coefficients"], boundary["verification"], last.finetuned
+    c, conf = boundary.coefficients, boundary.confirmation
     round_kept = {"multiple": s.round_kept, "groups": list(s.round_groups)} if s.round_kept > 1 else None
+    tuned = last.finetuned
     wall = None if tuned is None else tuned.log["wall_s"]
+    verification = boundary.verification if boundary.kind != "dense" else boundary.points[0].verification
+    stable = boundary.confirmed
     return {
         "experiment": name,
         "seed": s.seed,
         "controller": s.controller,
+        "criterion": s.verdict.criterion,
         "checkpoint": display_path(problem.checkpoint),
         "searched_with": planner_entry(problem, s.planner),
         "verified_with": planner_entry(last.verifier, s.verify_planner),
-        **search_result(problem, objective, config, last.search, last.selection, final, certification, round_kept,
-                        c=c, candidate=boundary["candidate"]),
+        **search_result(problem, objective, config, last.search, last.candidates, c, boundary.candidate),
+        "round_kept": round_kept,
         "risk": s.verdict.risk,
-        "max_stable_sparsity": boundary["max_stable_sparsity"],
-        "backed_off": boundary["backed_off"],
-        "fallbacks": boundary["fallbacks"],
-        "boundary_curve": boundary["curve"],
+        "stable": stable,
+        "stated_confidence": boundary.stated_confidence if stable else None,
+        "verdict": (conf.verdict_line(boundary.stated_confidence) if conf is not None else
+                    "no pruned controller passed: the dense loop is the answer"),
+        "max_stable_sparsity": boundary.sparsity,
+        "boundary": {"gate": boundary.sparsity, "physical": boundary.boundaries["physical"],
+                     "lyapunov": boundary.boundaries["lyapunov"], "gate_verified": boundary.boundaries["gate"]},
+        "verification": None if verification is None else verification.to_dict(),
+        "confirmation": None if conf is None else conf.to_dict(),
+        "confirmations": boundary.confirmations,
+        "margin": {"dense": boundary.dense_margin, "pruned": None if conf is None else conf.margin["pruned"],
+                   "tolerance": s.verdict.margin_tolerance, "kept": None if conf is None else conf.margin["kept"]},
+        "tests_made": boundary.tests_made,
+        "backed_off": boundary.kind not in ("pick",),
+        "kept": boundary.kind,
+        "verified_points": [p.to_dict() for p in boundary.points],
+        "non_monotone": boundary.non_monotone,
+        "boundary_curve": boundary.curve,
+        "return_mean": None if conf is None else conf.pruned["return_mean"],
+        # the dense loop on the kept controller's confirmation starts (its first ones), else its verification's
+        "dense_return_mean": next((r.dense["return_mean"] for r in (conf, verification)
+                                   if r is not None and r.dense is not None), None),
+        "certified_starts": certification,
         "pruning": {**(problem.pruning_info or {}), "consumer_error": consumer_errors(problem, c)},
-        "finetune": {"steps": s.finetune_steps, "before": last.verification.to_dict(),
-                     "after": None if last.after is None else last.after.to_dict(),
+        "finetune": {"steps": s.finetune_steps,
                      **({} if tuned is None else {"config": dataclasses.asdict(s.finetune), "wall_s": wall,
                                                   "steps_per_s": round(s.finetune_steps / wall, 3) if wall else None})},
         "rounds": [rd.summary(problem) for rd in rounds],
         "module_widths": widths,
         "pruned_model": display_path(model_dir),
         "latency": None if latency is None else latency_check(saved_cfg(problem), problem.params, problem.groups,
-                                                              last.selection.coefficients, s.controller, latency,
-                                                              s.latency_budget_ms),
+                                                              c, s.controller, latency, s.latency_budget_ms),
     }
 
 
+def _rate(r: dict | None) -> str:
+    if r is None or r.get("rate") is None:
+        return "-"
+    lo, hi = r["interval"]
+    return f"{r['k']}/{r['n']} [{lo:.2f}, {hi:.2f}]"
+
+
 def summary_lines(result: dict) -> list[str]:
-    """The short table a finished experiment prints: dense vs pruned, the verdict, the boundary curve."""
+    """The short table a finished experiment prints: dense vs pruned per part, the verdict, the boundaries, the
+    curve."""
     lines = []
-
-    def out(*parts) -> None:
-        lines.append(" ".join(str(p) for p in parts))
-
-    v = result["verification"]
-    margin = v.get("margin") or {}
-    out(f"{'controller':<10} {'sparsity':>9} {'ctrl sparsity':>13} {'certified':>10} {'settled':>8} {'return':>7} "
-          f"{'margin':>7}")
-    for label, m, s, cs, mg in (("dense", v["dense"], 0.0, 0.0, margin.get("dense")),
-                                ("pruned", v["pruned"], result["sparsity"], result["controller_sparsity"],
-                                 margin.get("pruned"))):
-        kick = "-" if mg is None else f"{mg['kick']:g}"
-        out(f"{label:<10} {100 * s:>8.2f}% {100 * cs:>12.2f}% {m['stable_fraction']:>10.2f} "
-              f"{m['settled_fraction']:>8.2f} {m['return_mean']:>7.1f} {kick:>7}")
-    out(f"verdict ({v['episodes']} fresh verification episodes, risk {result['risk']}): {result['verdict']}")
-    if result.get("backed_off"):
-        out(f"the search's pick ({100 * result['selection']['picked_sparsity']:.2f} %) failed its verification: "
-              f"{len(result['fallbacks'])} other candidate(s) tried, then backed off along the segment to the dense "
-              f"loop -> {100 * result['sparsity']:.2f} %")
-    out("boundary curve (alpha: sparsity, certified [95 % interval], settled, return, margin rad/s):")
+    out = lines.append
+    v, conf = result["verification"], result["confirmation"]
+    out(f"{'controller':<10} {'sparsity':>9} {'stream':<15} {'physical':>22} {'lyapunov':>22} {'return':>7} "
+        f"{'margin':>7}")
+    margin = result["margin"]
+    beside = next((r for r in (conf, v) if r is not None and r["dense"] is not None), None)
+    if beside is not None:  # the dense loop on the first starts of the confirmation (else the verification)
+        d = beside["dense"]
+        out(f"{'dense':<10} {0.0:>8.2f}% {beside['stream']:<15} {_rate(d['physical']):>22} "
+            f"{_rate(d['lyapunov']):>22} {d['return_mean']:>7.1f} {margin['dense']['kick']:>7g}")
+    for label, row in (("verified", v), ("confirmed", conf)):
+        if row is None or (label == "verified" and conf is not None and row["stream"] == conf["stream"]):
+            continue
+        mg = "-" if row.get("margin") is None else f"{row['margin']['pruned']['kick']:g}"
+        out(f"{label:<10} {100 * result['sparsity']:>8.2f}% {row['stream']:<15} {_rate(row['physical']):>22} "
+            f"{_rate(row['lyapunov']):>22} {row['return_mean']:>7.1f} {mg:>7}")
+    out(f"verdict ({result['criterion']}, risk {result['risk']}): {result['verdict']}")
+    b = result["boundary"]
+    out(f"boundaries: gate (confirmed) {100 * b['gate']:.2f} %, physical {100 * b['physical']:.2f} %, lyapunov "
+        f"{100 * b['lyapunov']:.2f} % of TOLD (the sparsest verified point each part accepted); tests made "
+        f"{result['tests_made']}")
+    if result["backed_off"]:
+        out(f"kept: {result['kept']} (the search's best candidate was {100 * result['candidates']['sparsity'][0]:.2f} "
+            "%)")
+    for pair in result["non_monotone"]:
+        out(f"non-monotone ({pair['test']}): {100 * pair['passed_sparsity']:.2f} % passed, "
+            f"{100 * pair['failed_sparsity']:.2f} % failed")
+    out("verified points (kind: sparsity, physical, lyapunov, decision):")
+    for r in result["verified_points"]:
+        out(f"  {r['kind']:<8} {100 * r['sparsity']:>6.2f} %  {_rate(r['physical'])}  {_rate(r['lyapunov'])}  "
+            f"{r['gate']['decision']}")
+    out("boundary curve (alpha: sparsity, physical, lyapunov, V rejects physically stable, return):")
     for r in result["boundary_curve"]:
-        lo, hi = r["certified_interval"]
-        mg = "-" if r["margin"] is None else f"{r['margin']['kick']:g}"
-        rate = "-" if r["certified_rate"] is None else f"{r['certified_rate']:.2f}"
-        out(f"  {r['alpha']:>5.3f} {r['kind']:<8} {100 * r['sparsity']:>6.2f} %  {rate} [{lo:.2f}, {hi:.2f}] "
-              f"settled {r['settled_rate']:.2f}  return {r['return_mean']:.1f}  margin {mg}"
-              f"  ({r['episodes']} ep{', stopped early' if r['stopped_early'] else ''})")
-    mss = result["max_stable_sparsity"]
-    out(f"max stable sparsity: {'none' if mss is None else f'{100 * mss:.2f} % of TOLD'}")
+        out(f"  {r['alpha']:>5.3f} {100 * r['sparsity']:>6.2f} %  {_rate(r['physical'])}  {_rate(r['lyapunov'])}  "
+            f"{_rate(r['v_rejects_physical'])}  {r['return_mean']:.1f}")
+    out(f"max stable sparsity: {100 * result['max_stable_sparsity']:.2f} % of TOLD"
+        + (f" (stated confidence {100 * result['stated_confidence']:.3g} %)" if result["stable"] else ""))
     if result.get("round_kept"):
         r = result["round_kept"]
-        rounded = (result.get("selection") or {}).get("picked_sparsity", result["sparsity"])  # before any back-off
-        out(f"kept units of {', '.join(r['groups'])} rounded up to multiples of {r['multiple']}: the pick's sparsity "
-              f"{100 * r['search_sparsity']:.2f} % as searched -> {100 * rounded:.2f} % rounded")
+        out(f"kept units of {', '.join(r['groups'])} rounded up to multiples of {r['multiple']}")
     if result.get("latency"):
         lat = result["latency"]
         out(f"latency budget {lat['budget_ms']:g} ms: predicted {lat['predicted_ms']:.3f} ms, measured p50 "
-              f"{lat['measured_p50_ms']:.3f} ms (dense {lat['dense_measured_p50_ms']:.3f} ms) -> "
-              f"{'meets it' if lat['meets_budget'] else 'MISSES it'}; this machine runs the dense controller at "
-              f"{lat['speed_vs_profile']:.2f} x the profiled latency, at the profiled speed it "
-              f"{'meets' if lat['meets_budget_at_profile_speed'] else 'misses'} it")
+            f"{lat['measured_p50_ms']:.3f} ms (dense {lat['dense_measured_p50_ms']:.3f} ms) -> "
+            f"{'meets it' if lat['meets_budget'] else 'MISSES it'}; this machine runs the dense controller at "
+            f"{lat['speed_vs_profile']:.2f} x the profiled latency, at the profiled speed it "
+            f"{'meets' if lat['meets_budget_at_profile_speed'] else 'misses'} it")
     nonzero = {k: round(c, 3) for k, c in result["coefficients"].items() if c > 0}
-    out("coefficients:", nonzero or "none")
-    out("found (feasible in the search and stable on the selection episodes):", "yes" if result["found"] else "NO")
+    out(f"coefficients: {nonzero or 'none'}")
+    out(f"found (feasible in the search): {'yes' if result['found'] else 'NO'}")
     return lines

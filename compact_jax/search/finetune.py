@@ -35,6 +35,7 @@ import optax
 from flax import struct
 from tqdm.auto import tqdm
 
+from compact_jax.streams import episode_keys, stream_key
 from compact_jax.envs.pendulum import PendulumSwingup
 from compact_jax.pruning import expand
 from compact_jax.search.calibration import dense_observations
@@ -172,9 +173,8 @@ def add_observations(state: FinetuneState, obs: jax.Array) -> FinetuneState:
 
 
 def collection_keys(seed: int, collection: int, episodes: int) -> jax.Array:
-    """Start keys of collection ``collection`` (a stream disjoint from the search's, fold_in 4)."""
-    base = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), 4), collection)
-    return jax.random.split(base, episodes)
+    """Start keys of collection ``collection`` (its own stream, ``streams.episode_keys``)."""
+    return episode_keys(seed, "finetune_collection", episodes, collection)
 
 
 def finetune(student_cfg: TDMPCConfig, student_params, teacher_cfg: TDMPCConfig, teacher_params,
@@ -194,7 +194,7 @@ def finetune(student_cfg: TDMPCConfig, student_params, teacher_cfg: TDMPCConfig,
         restored = checkpoint.load(state)
         if restored is not None:
             state, log = restored
-    key = jax.random.fold_in(jax.random.key(seed), 5)
+    key = stream_key(seed, "finetune_steps")
     statics = dict(student_cfg=student_cfg, teacher_cfg=teacher_cfg, controller=controller, config=config)
     done = int(state.step)
     with tqdm(total=config.steps, initial=done, desc="fine-tune", unit="step", disable=not progress) as bar:

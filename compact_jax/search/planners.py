@@ -16,8 +16,8 @@ import os
 from typing import Any
 
 from compact_jax.search.problem import Problem
-from compact_jax.tdmpc.checkpoint import read_agent_info
-from compact_jax.tdmpc.config import PlannerConfig, TDMPCConfig
+from compact_jax.tdmpc.checkpoint import read_agent_config
+from compact_jax.tdmpc.config import PlannerConfig
 from compact_jax.tdmpc.controller import controller_kind
 
 PLANNERS = ("full", "light")  # the agent's own planner, PlannerConfig.light()
@@ -25,7 +25,7 @@ PLANNERS = ("full", "light")  # the agent's own planner, PlannerConfig.light()
 
 def agent_planner(checkpoint: str | os.PathLike | None = None) -> PlannerConfig:
     """The planner of the agent at ``checkpoint`` (default: the shipped one), from its metadata."""
-    return TDMPCConfig.from_dict(read_agent_info(checkpoint)["config"]).planner
+    return read_agent_config(checkpoint).planner
 
 
 def planner_config(name: str, agent: PlannerConfig, matmul: str = "float32") -> PlannerConfig:

@@ -22,10 +22,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from compact_jax.streams import episode_keys
 from compact_jax.envs.pendulum import PendulumSwingup
-from compact_jax.lyapunov.io import load_criteria, load_lyapunov, lyapunov_path
+from compact_jax.lyapunov.io import load_criteria, load_lyapunov, load_physical_criteria, lyapunov_path
 from compact_jax.lyapunov.metrics import StabilityCriteria
 from compact_jax.lyapunov.model import LyapunovConfig
+from compact_jax.lyapunov.verdict import PhysicalCriteria
 from compact_jax.pruning import (COMPONENT, Calibration, Compensation, GroupSet, coefficients_for_sparsity,
                                  compacted_shapes, compensate,
                                  find_groups, prepare, rank)
@@ -50,7 +52,8 @@ class Problem:
     ``base`` params pruned (``None``: the dense ``params``; a pruned, fine-tuned agent at the dense shapes to prune
     it further). ``calibration``: the moments the compensation and the importance were computed from (``None`` if
     neither needed data); ``pruning_info``: how (importance, compensation, calibration episodes, timings);
-    ``trace_cache``: where the verdict batches after the search are kept (``search.cache``; ``None``: nowhere)."""
+    ``trace_cache``: where the verdict batches after the search are kept (``search.cache``; ``None``: nowhere);
+    ``physical``: the verdict's physical thresholds calibrated with V (``verdict.PhysicalCriteria``)."""
 
     cfg: TDMPCConfig
     params: Any
@@ -63,6 +66,7 @@ class Problem:
     calibration: Calibration | None = None
     pruning_info: dict | None = None
     trace_cache: TraceCache | None = None
+    physical: PhysicalCriteria = PhysicalCriteria()
 
     @property
     def groups(self) -> GroupSet:
@@ -119,6 +123,7 @@ def load_problem(
     max_coefficient: float = 0.95,
     planner: PlannerConfig | None = None,
     criteria: StabilityCriteria | None = None,
+    criterion: str = "both",
     compensation: str = "none",
     ridge: float = DEFAULT_RIDGE,
     calibration_episodes: int = 32,
@@ -127,7 +132,8 @@ def load_problem(
     check: Callable[[Layout], Any] | None = None,
 ) -> Problem:
     """The problem of pruning the agent at ``checkpoint`` (default: the shipped one) judged by the V at
-    ``lyapunov`` (default ``<checkpoint>/lyapunov``) with ``criteria`` (default: those calibrated with that V).
+    ``lyapunov`` (default ``<checkpoint>/lyapunov``) with ``criteria`` (default: those calibrated with that V) and
+    the physical criteria calibrated with it; the search's short check asks for ``criterion``'s parts.
     ``planner`` replaces the agent's planner of the ``plan`` controller. A data-driven ``importance`` or a
     ``compensation`` other than ``"none"`` calibrates on ``calibration_episodes`` dense closed-loop episodes of the
     seed's calibration stream (``calibration.calibrate_agent``); ``calibrate`` asks for the calibration whatever
@@ -138,6 +144,7 @@ def load_problem(
     lyap_cfg, v_variables, metadata = load_lyapunov(lyapunov if lyapunov is not None else lyapunov_path(checkpoint),
                                                     ref_params=params)
     criteria = load_criteria(metadata) if criteria is None else criteria
+    physical = load_physical_criteria(metadata, controller)
     if planner is not None:
         cfg = dataclasses.replace(cfg, planner=planner)
     groups = find_groups(told_closed_loop_fn(TOLD(cfg.model)), params, *told_example_inputs(cfg.model))
@@ -148,8 +155,9 @@ def load_problem(
                                                              compensation, ridge, calibration_episodes, seed,
                                                              calibrate=calibrate)
     space = SearchSpace.of(groups, searched_groups(groups, controller), max_coefficient)
-    setup = EvaluationSetup(groups, space, env, cfg, lyap_cfg, controller, criteria)
-    return Problem(cfg, params, lyap_cfg, v_variables, setup, str(checkpoint), comp, None, calibration, info)
+    setup = EvaluationSetup(groups, space, env, cfg, lyap_cfg, controller, criteria, criterion)
+    return Problem(cfg, params, lyap_cfg, v_variables, setup, str(checkpoint), comp, None, calibration, info,
+                   physical=physical)
 
 
 def ranked_and_compensated(groups: GroupSet, params, cfg: TDMPCConfig, env: PendulumSwingup, controller: str,
@@ -199,12 +207,7 @@ def controller_sparsity(groups: GroupSet, c, controller: str) -> tuple[int, floa
     return total, 1.0 - component_params(groups, comps, np.asarray(c, np.float32)) / total
 
 
-def episode_keys(seed: int, stream: int, episodes: int) -> jax.Array:
-    """Fixed episode keys of a ``stream``: 0 the search's, 1 the selection's, 2 the verification's (disjoint)."""
-    return jax.random.split(jax.random.fold_in(jax.random.key(seed), stream), episodes)
-
-
-def certified_starts(problem: Problem, seed: int, stream: int, episodes: int, candidates: int) -> tuple[jax.Array, dict]:
+def certified_starts(problem: Problem, seed: int, stream: str, episodes: int, candidates: int) -> tuple[jax.Array, dict]:
     """``episodes`` keys whose episodes the *dense* agent completes stably under V, from ``candidates`` fixed keys.
 
     The shipped V certifies the dense loop on every one of 200 fresh starts (``experiments/results/

@@ -14,6 +14,7 @@ episodes); the best feasible one by score (``best_feasible``, ``None`` if none y
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 from typing import Any
 
@@ -180,7 +181,7 @@ class SearchState:
                 best_feasible=candidate(history["best_feasible"]),
                 evaluated=Evaluated(**{k: tuple(v) for k, v in history["evaluated"].items()}),
             )
-        except (KeyError, TypeError) as e:
+        except (KeyError, TypeError, AttributeError) as e:
             raise ValueError(f"malformed search history ({e!r})") from e
         if history.get("generations_done") != state.generations_done:
             raise ValueError("malformed search history (generations_done and rows differ)")
@@ -222,6 +223,81 @@ def check_resumable(directory: str | Path, expected: dict) -> None:
     if diff:
         raise ValueError(f"--resume: the checkpoint in {str(directory)!r} was written with other settings ({diff}); "
                          "resume with the flags it was started with, or start again with another --out")
+    check_search_files(directory)
+
+
+def check_search_files(directory: str | Path) -> None:
+    """Before any work (``check_resumable``, without the problem that ``load_search`` needs): the search checkpoint
+    in ``directory`` holds the arrays its metadata lists, readable, shaped as a CMA-ES state of one dimension n
+    (``mean``, ``p_std``, ``p_c``, ``D`` (n,), ``C``, ``B`` (n, n), a scalar ``std`` and ``generation_counter``)
+    and finite; its history is well-formed, with finite solutions of n samples, and as many generations as the
+    state; ``history.json`` beside it, if there, is a readable history too. ``ValueError`` naming the file and
+    what is wrong."""
+    directory = Path(directory)
+    path = require_checkpoint(directory)
+    where = f"--resume: the search checkpoint {str(path)!r}"
+    metadata = checkpoint.read_metadata(path, SEARCH_FORMAT, FORMAT_VERSION, "search checkpoint")
+    arrays = metadata.get("arrays")
+    if not (isinstance(arrays, dict) and all(isinstance(v, list) and all(isinstance(n, int) and not isinstance(
+            n, bool) and n >= 0 for n in v) for v in arrays.values())):
+        raise ValueError(f"{where} is corrupt: no array layout in its {checkpoint.METADATA}")
+    stored = checkpoint.restore(path, "state", arrays, check_finite=False)
+    missing = sorted({*_FINITE_CMA_FIELDS, "generation_counter"} - set(stored))
+    if missing:
+        raise ValueError(f"{where} is corrupt: its state/ lacks the CMA-ES arrays {missing}")
+    n = np.shape(stored["mean"])[0] if np.ndim(stored["mean"]) == 1 else -1
+    shapes = {"mean": (n,), "p_std": (n,), "p_c": (n,), "D": (n,), "C": (n, n), "B": (n, n), "std": (),
+              "generation_counter": ()}
+    wrong = sorted(k for k, shape in shapes.items() if n < 1 or np.shape(stored[k]) != shape)
+    if wrong:
+        raise ValueError(f"{where} is corrupt: its state/ arrays {wrong} are not shaped as a CMA-ES state "
+                         f"({ {k: list(np.shape(stored[k])) for k in wrong} })")
+    bad = checkpoint.non_finite({k: stored[k] for k in _FINITE_CMA_FIELDS})
+    if bad:
+        raise ValueError(f"{where} holds a non-finite CMA-ES state ({bad}); start again with another --out")
+    history = metadata.get("history")
+    if not isinstance(history, dict):
+        raise ValueError(f"{where} is corrupt: no history in its {checkpoint.METADATA}")
+    state = _checked_history(history, n, f"{where} is corrupt")
+    if state.generations_done != int(stored["generation_counter"]):
+        raise ValueError(f"{where} is inconsistent: its history has {state.generations_done} generations, its "
+                         f"CMA-ES state {int(stored['generation_counter'])}")
+    people = directory / HISTORY_FILE
+    if people.exists():
+        try:
+            text = json.loads(people.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise ValueError(f"--resume: {str(people)!r} is corrupt: unreadable ({e})") from None
+        if not isinstance(text, dict):
+            raise ValueError(f"--resume: {str(people)!r} is corrupt: not a search history")
+        _checked_history(text, n, f"--resume: {str(people)!r} is corrupt")
+
+
+def _checked_history(history: dict, n: int, corrupt: str) -> SearchState:
+    """``history`` as a ``SearchState`` (without the CMA-ES arrays), its solutions finite, their samples ``n``
+    long and their coefficients one length (``ValueError`` starting with ``corrupt``)."""
+    try:
+        state = SearchState.from_history(history, None)
+    except ValueError as e:
+        raise ValueError(f"{corrupt}: {e}") from None
+    found = [("best", state.best), ("best_feasible", state.best_feasible),
+             *((f"candidate {i}", c) for i, c in enumerate(state.candidates))]
+    lengths = set()
+    for name, cand in found:
+        if cand is None:
+            continue
+        try:
+            x, c = np.asarray(cand.x, np.float64), np.asarray(cand.c, np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{corrupt}: the solution {name} is not numbers") from None
+        if x.shape != (n,) or c.ndim != 1:
+            raise ValueError(f"{corrupt}: the solution {name} has {list(x.shape)} samples, the CMA-ES state {n}")
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(c))):
+            raise ValueError(f"{corrupt}: it holds a non-finite solution ({name}); start again with another --out")
+        lengths.add(c.shape[0])
+    if len(lengths) > 1:
+        raise ValueError(f"{corrupt}: its solutions have coefficient vectors of lengths {sorted(lengths)}")
+    return state
 
 
 def comparable(settings: dict) -> dict:

@@ -85,6 +85,13 @@ def read_agent_info(path: str | os.PathLike | None = None) -> dict[str, Any]:
     return _read_metadata(path, AGENT_FORMAT)
 
 
+def read_agent_config(path: str | os.PathLike | None = None) -> TDMPCConfig:
+    """The ``TDMPCConfig`` of an agent checkpoint (default: the shipped one) without loading arrays, every field
+    checked (``ValueError`` naming the checkpoint, its metadata file and the field)."""
+    path = default_checkpoint_path() if path is None else Path(path)
+    return _config(_read_metadata(path, AGENT_FORMAT), path)
+
+
 def checkpoint_integrator(metadata: dict[str, Any]) -> str:
     """The env integrator a checkpoint's agent was trained on; checkpoints written before the choice existed
     were all trained on RK4."""
@@ -120,6 +127,8 @@ def read_training_metadata(path: str | os.PathLike) -> tuple[TDMPCConfig, dict[s
     """``(cfg, progress, integrator)`` of a training checkpoint, without loading its arrays."""
     path = Path(path)
     metadata = _read_metadata(path, TRAINING_FORMAT)
+    if not isinstance(metadata.get("progress"), dict):
+        raise ValueError(f"checkpoint {path} is corrupt: no progress dict in {checkpoint.METADATA}")
     return _config(metadata, path), metadata["progress"], checkpoint_integrator(metadata)
 
 

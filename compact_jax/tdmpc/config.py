@@ -16,6 +16,7 @@ import numbers
 from collections.abc import Mapping
 from typing import Any
 
+from compact_jax.fields import check_field_types
 from compact_jax.presets import preset
 
 
@@ -66,6 +67,15 @@ class ModelConfig:
     widths: tuple[tuple[str, int], ...] = ()
 
     def __post_init__(self):
+        for name in ("action_dim", "num_channels", "latent_dim", "mlp_dim"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if len(self.obs_shape) != 3 or min(self.obs_shape) < 1:
+            raise ValueError(f"obs_shape must be three sizes >= 1 (height, width, channels), got {self.obs_shape}")
+        if any(k < 1 for k in self.kernel_sizes) or any(s < 1 for s in self.strides):
+            raise ValueError(f"kernel_sizes and strides must be >= 1, got {self.kernel_sizes}, {self.strides}")
+        if not self.layer_norm_eps > 0:
+            raise ValueError(f"layer_norm_eps must be > 0, got {self.layer_norm_eps}")
         if len(self.kernel_sizes) != len(self.strides):
             raise ValueError(
                 f"kernel_sizes {self.kernel_sizes} and strides {self.strides} must have the same length"
@@ -172,6 +182,12 @@ class PlannerConfig:
             raise ValueError(f"matmul must be one of {MATMULS}, got {self.matmul!r}")
         if self.horizon < 1 or self.iterations < 1:
             raise ValueError(f"horizon and iterations must be >= 1, got {self.horizon}, {self.iterations}")
+        if self.num_samples < 1 or self.num_pi_trajs < 0:
+            raise ValueError(f"num_samples must be >= 1 and num_pi_trajs >= 0, got {self.num_samples}, "
+                             f"{self.num_pi_trajs}")
+        if not (self.temperature > 0 and 0 <= self.momentum <= 1 and 0 < self.discount <= 1):
+            raise ValueError(f"need temperature > 0, momentum in [0, 1] and discount in (0, 1], got "
+                             f"{self.temperature}, {self.momentum}, {self.discount}")
         if not 1 <= self.num_elites <= self.num_samples + self.num_pi_trajs:
             raise ValueError(
                 f"num_elites={self.num_elites} must be in [1, num_samples + num_pi_trajs = "
@@ -305,29 +321,53 @@ class TDMPCConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TDMPCConfig":
-        """Inverse of ``to_dict``; unknown or missing keys raise ``ValueError``."""
+        """Inverse of ``to_dict``; unknown keys, missing sections and a field of the wrong type (a string for an
+        integer, a bool for a number, a NaN or an infinity) raise ``ValueError`` naming the field
+        (``"model.mlp_dim must be an integer, got '512'"``). Other missing fields take their defaults (checkpoints
+        written before the field existed)."""
+        if not isinstance(d, Mapping):
+            raise ValueError(f"not a TDMPCConfig dict: got {type(d).__name__}")
+        missing = [k for k in ("model", "planner", "train") if k not in d]
+        if missing:
+            raise ValueError(f"not a TDMPCConfig dict: no {missing} section")
+        unknown = sorted(set(d) - {"model", "planner", "train"})
+        if unknown:
+            raise ValueError(f"not a TDMPCConfig dict: unknown sections {unknown}")
+        if not isinstance(d["train"], Mapping):
+            raise ValueError(f"train must be a dict, got {type(d['train']).__name__}")
+        train = dict(d["train"])
+        for name in ("std_schedule", "horizon_schedule"):
+            if name not in train:
+                raise ValueError(f"not a TDMPCConfig dict: train.{name} is missing")
+            train[name] = _build(Schedule, train[name], f"train.{name}")
+        if train.get("collect_planner") is not None:
+            train["collect_planner"] = _build(PlannerConfig, train["collect_planner"], "train.collect_planner")
         try:
-            train = dict(d["train"])
-            for name in ("std_schedule", "horizon_schedule"):
-                train[name] = _build(Schedule, train[name])
-            if train.get("collect_planner") is not None:
-                train["collect_planner"] = _build(PlannerConfig, train["collect_planner"])
             return cls(
-                model=_build(ModelConfig, d["model"]),
-                planner=_build(PlannerConfig, d["planner"]),
-                train=_build(TrainConfig, train),
+                model=_build(ModelConfig, d["model"], "model"),
+                planner=_build(PlannerConfig, d["planner"], "planner"),
+                train=_build(TrainConfig, train, "train"),
             )
-        except (KeyError, TypeError) as e:
+        except TypeError as e:  # (the fields' types are checked above; kept for anything they miss)
             raise ValueError(f"not a TDMPCConfig dict: {e}") from e
 
 
-def _build(kind, d: dict[str, Any]):
-    """Construct dataclass ``kind`` from ``d``, turning JSON lists back into tuples."""
+def _build(kind, d: Any, where: str):
+    """Construct dataclass ``kind`` from ``d`` (the section ``where`` of a config dict), turning JSON lists back
+    into tuples, after checking every field's type against ``kind``'s annotations (``ValueError`` naming
+    ``where.field``)."""
+    if not isinstance(d, Mapping):
+        raise ValueError(f"{where} must be a dict, got {type(d).__name__}")
     names = {f.name for f in dataclasses.fields(kind)}
     unknown = set(d) - names
     if unknown:
-        raise ValueError(f"unknown {kind.__name__} fields: {sorted(unknown)}")
-    return kind(**{k: _tuples(v) for k, v in d.items()})
+        raise ValueError(f"unknown {kind.__name__} fields in {where}: {sorted(unknown)}")
+    values = {k: _tuples(v) for k, v in d.items()}
+    check_field_types(kind, values, where)
+    try:
+        return kind(**values)
+    except ValueError as e:  # a range the constructor checks: name the section
+        raise ValueError(f"{where}: {e}") from e
 
 
 def _tuples(v):
