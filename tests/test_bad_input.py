@@ -4,11 +4,9 @@ folder (no Orbax log lines before the error), and ``--resume`` of a search whose
 batches are corrupt (refused before the calibration). The flag-level cases are in test_cli.py's matrix."""
 
 import dataclasses
-import importlib
 import json
 import os
 import random
-import re
 import shutil
 import subprocess
 import sys
@@ -28,16 +26,9 @@ from compact_jax.tdmpc.checkpoint import default_checkpoint_path
 from compact_jax.tdmpc.config import TDMPCConfig
 from experiments import cli, stability_boundary
 
+from cli_checks import refused as _refused
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _refused(capsys, command: str, argv: list[str], message: str) -> None:
-    """``command`` refuses ``argv``: status 2 and one ``error:`` line matching ``message`` (as test_cli.py's)."""
-    with pytest.raises(SystemExit) as exit_info:
-        importlib.import_module(command).main(argv)
-    assert exit_info.value.code == 2, (command, argv)
-    err = capsys.readouterr().err.splitlines()
-    assert len(err) == 1 and err[0].startswith("error: ") and re.search(message, err[0]), (command, argv, err)
 
 
 # -- --out: created (and removed again) before any work -----------------------------------------------------------

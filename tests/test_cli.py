@@ -14,6 +14,8 @@ import pytest
 
 from compact_jax.tdmpc.checkpoint import default_checkpoint_path
 
+from cli_checks import refused as _refused
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -38,14 +40,6 @@ WITH_CHECKPOINT = ["experiments.component_sensitivity", "experiments.evaluate", 
                    "benchmarks.search_throughput", "benchmarks.compensation_speed", "benchmarks.plan_breakdown",
                    "benchmarks.gpu_profile"]
 AGENT_ARGS = {"experiments.evaluate": ["--controller", "policy"]}  # the default controller needs no agent
-
-
-def _refused(capsys, command: str, argv: list[str], message: str) -> None:
-    with pytest.raises(SystemExit) as exit_info:
-        importlib.import_module(command).main(argv)
-    assert exit_info.value.code == 2, (command, argv)
-    err = capsys.readouterr().err.splitlines()
-    assert len(err) == 1 and err[0].startswith("error: ") and re.search(message, err[0]), (command, argv, err)
 
 
 @pytest.mark.parametrize("command", COMMANDS)
