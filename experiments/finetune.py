@@ -71,6 +71,18 @@ def teacher_path(model: Path, teacher: str | None) -> Path:
     return Path(source)
 
 
+def load_model(args, purpose: str):
+    """``--model`` (required) and ``--teacher``: ``(model, small_cfg, small, plan, teacher)`` — the pruned agent
+    ``purpose`` says what is done to, and the dense agent it was cut from (``teacher_path``)."""
+    if args.model is None:
+        raise ValueError(f"--model is required: the pruned agent to {purpose} (a pruned_model/ folder)")
+    model = Path(args.model)
+    if not model.exists():
+        raise FileNotFoundError(f"--model {cli.display_path(model)}: no pruned agent there")
+    small_cfg, small, plan = load_pruned_agent(model)
+    return model, small_cfg, small, plan, teacher_path(model, args.teacher)
+
+
 def plot(path: Path, log: dict, before: dict, after: dict) -> None:
     import matplotlib
 
@@ -94,13 +106,7 @@ def plot(path: Path, log: dict, before: dict, after: dict) -> None:
 
 def run(args) -> dict:
     t_start = time.perf_counter()
-    if args.model is None:
-        raise ValueError("--model is required: the pruned agent to fine-tune (a pruned_model/ folder)")
-    model = Path(args.model)
-    if not model.exists():
-        raise FileNotFoundError(f"--model {cli.display_path(model)}: no pruned agent there")
-    small_cfg, small, plan = load_pruned_agent(model)
-    teacher = teacher_path(model, args.teacher)
+    model, small_cfg, small, plan, teacher = load_model(args, "fine-tune")
     config = cli.finetune_config(args, args.steps)
     problem = load_problem(teacher, args.lyapunov, args.controller)
     if problem.groups.leaf_paths != plan.groups.leaf_paths or problem.groups.leaf_shapes != plan.groups.leaf_shapes:

@@ -42,13 +42,12 @@ from compact_jax.lyapunov.io import load_criteria, load_lyapunov, load_physical_
 from compact_jax.lyapunov.verdict import VerdictConfig, episode_verdict, summary
 from compact_jax.presets import from_preset, preset_names
 from compact_jax.pruning import expand
-from compact_jax.search.compacted import load_pruned_agent
 from compact_jax.search.select import finite_params
 from compact_jax.streams import episode_keys
 from compact_jax.tdmpc.checkpoint import agent_env, load_agent
 from compact_jax.tdmpc.controller import CONTROLLERS
 from experiments import cli
-from experiments.finetune import teacher_path
+from experiments.finetune import load_model
 
 STREAM = "robustness"
 
@@ -114,13 +113,7 @@ def _plot(path: Path, rows: list[dict]) -> None:
 
 
 def run(args) -> dict:
-    if args.model is None:
-        raise ValueError("--model is required: the pruned agent to test (a pruned_model/ folder)")
-    model = Path(args.model)
-    if not model.exists():
-        raise FileNotFoundError(f"--model {cli.display_path(model)}: no pruned agent there")
-    small_cfg, small, plan = load_pruned_agent(model)
-    dense_path = teacher_path(model, args.teacher)
+    model, small_cfg, small, plan, dense_path = load_model(args, "test")
     cfg, params = load_agent(dense_path)
     lyap_cfg, v_variables, meta = load_lyapunov(args.lyapunov or lyapunov_path(dense_path), ref_params=params)
     criteria, physical = load_criteria(meta), load_physical_criteria(meta, args.controller)
